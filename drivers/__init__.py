@@ -1,0 +1,1 @@
+"""Hardware drivers (shipped as marted.drivers)."""

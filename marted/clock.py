@@ -1,0 +1,176 @@
+"""Time for everything in marted comes from an injected clock.
+
+Task and algorithm code never calls ``time.monotonic()``: it asks a :class:`Clock`. On the rover
+the clock is the event loop's monotonic time. In the simulator the event loop itself runs on
+virtual time (:class:`VirtualTimeLoop`): whenever every coroutine is waiting on a timer and no
+socket or executor job is pending, the loop jumps straight to the next timer instead of
+sleeping, so a 10-minute mission runs in seconds of wall time and every ``asyncio.sleep`` keeps
+its meaning.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import selectors
+import threading
+import time
+from collections.abc import Iterator
+from typing import Protocol, runtime_checkable
+
+
+@runtime_checkable
+class Clock(Protocol):
+    """Monotonic seconds, shared by the daemon and the simulator."""
+
+    def now_s(self) -> float: ...
+
+
+class MonotonicClock:
+    """Host monotonic time, for code that runs outside an event loop (CLI tools, benches)."""
+
+    def now_s(self) -> float:
+        return time.monotonic()
+
+
+class ManualClock:
+    """A clock that moves only when told to: for pure unit tests."""
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._t_s = start_s
+
+    def now_s(self) -> float:
+        return self._t_s
+
+    def advance(self, dt_s: float) -> None:
+        if dt_s < 0:
+            raise ValueError(f"time cannot go backwards (dt_s={dt_s})")
+        self._t_s += dt_s
+
+    def set(self, t_s: float) -> None:
+        if t_s < self._t_s:
+            raise ValueError(f"time cannot go backwards ({t_s} < {self._t_s})")
+        self._t_s = t_s
+
+
+class LoopClock:
+    """The running event loop's time: real on the rover, virtual in the simulator."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def now_s(self) -> float:
+        return self._loop.time()
+
+
+class _FastForwardSelector(selectors.BaseSelector):
+    """Wraps the real selector: polls real I/O without blocking, then advances virtual time.
+
+    Real file descriptors (loopback sockets of the emulators, the loop's self-pipe) are always
+    polled first, so real protocol traffic is never starved. While a job holds the clock
+    (:meth:`VirtualTimeLoop.hold`, e.g. planning in an executor thread) the selector blocks on real
+    I/O instead, so virtual time does not run ahead of a computation and results stay
+    deterministic.
+    """
+
+    def __init__(self, inner: selectors.BaseSelector, loop: VirtualTimeLoop) -> None:
+        self._inner = inner
+        self._loop = loop
+
+    def register(self, fileobj, events, data=None):  # type: ignore[no-untyped-def]
+        return self._inner.register(fileobj, events, data)
+
+    def unregister(self, fileobj):  # type: ignore[no-untyped-def]
+        return self._inner.unregister(fileobj)
+
+    def modify(self, fileobj, events, data=None):  # type: ignore[no-untyped-def]
+        return self._inner.modify(fileobj, events, data)
+
+    def get_map(self):  # type: ignore[no-untyped-def]
+        return self._inner.get_map()
+
+    def close(self) -> None:
+        self._inner.close()
+
+    def select(self, timeout=None):  # type: ignore[no-untyped-def]
+        ready = self._inner.select(0)
+        if ready or timeout == 0:
+            return ready
+        if self._loop.held:
+            # A computation owns time: wait for it (its completion wakes the self-pipe).
+            # (bounded, so a hold taken by mistake on the loop thread cannot hang forever).
+            return self._inner.select(0.5)
+        if timeout is None:
+            # Nothing scheduled at all: only real I/O can wake us.
+            return self._inner.select(None)
+        if self._loop.real_io_grace_s > 0.0:
+            # Give peers in other threads or processes a moment of real time before jumping.
+            ready = self._inner.select(self._loop.real_io_grace_s)
+            if ready:
+                return ready
+        self._loop.advance(timeout)
+        return []
+
+
+class VirtualTimeLoop(asyncio.SelectorEventLoop):
+    """An asyncio loop whose ``time()`` is virtual and fast-forwards over idle waits."""
+
+    def __init__(self, start_s: float = 0.0, real_io_grace_s: float = 0.0) -> None:
+        super().__init__(selectors.DefaultSelector())
+        self._virtual_s = start_s
+        self._holds = 0
+        self._hold_lock = threading.Lock()
+        self.real_io_grace_s = real_io_grace_s
+        self._selector = _FastForwardSelector(self._selector, self)  # type: ignore[has-type]
+
+    def time(self) -> float:
+        return self._virtual_s
+
+    def advance(self, dt_s: float) -> None:
+        if dt_s > 0:
+            self._virtual_s += dt_s
+
+    @property
+    def held(self) -> bool:
+        return self._holds > 0
+
+    @contextlib.contextmanager
+    def hold(self) -> Iterator[None]:
+        """Freeze virtual time while a computation (often in a thread) runs."""
+        with self._hold_lock:
+            self._holds += 1
+        try:
+            yield
+        finally:
+            with self._hold_lock:
+                self._holds -= 1
+            self.call_soon_threadsafe(lambda: None)
+
+
+@contextlib.contextmanager
+def hold_time(loop: asyncio.AbstractEventLoop) -> Iterator[None]:
+    """Hold virtual time if ``loop`` is virtual; a no-op on a real loop."""
+    if isinstance(loop, VirtualTimeLoop):
+        with loop.hold():
+            yield
+    else:
+        yield
+
+
+async def sleep_until(clock: Clock, deadline_s: float) -> None:
+    """Sleep to an absolute deadline (``next += period`` scheduling never accumulates drift)."""
+    delay_s = deadline_s - clock.now_s()
+    await asyncio.sleep(max(0.0, delay_s))
+
+
+def run(coro, *, virtual: bool, start_s: float = 0.0):  # type: ignore[no-untyped-def]
+    """Run ``coro`` to completion on a virtual-time or a real-time loop."""
+    loop: asyncio.AbstractEventLoop = VirtualTimeLoop(start_s) if virtual else asyncio.new_event_loop()
+    try:
+        return loop.run_until_complete(coro)
+    finally:
+        try:
+            loop.run_until_complete(loop.shutdown_asyncgens())
+            loop.run_until_complete(loop.shutdown_default_executor())
+        finally:
+            loop.close()

@@ -1,0 +1,146 @@
+"""The hardware seams: one small interface per device, and the backend registry.
+
+The daemon sees only these protocols; it cannot tell whether a Phidget, a Hokuyo, a CAN bus or
+the simulator is behind them. Backends are named in ``[backends]`` of the config and imported
+lazily, so a machine without a vendor library never imports it.
+
+Errors form a small hierarchy; drivers translate vendor exceptions at the boundary
+(``raise DeviceNotFound(...) from err``) and nothing vendor-specific leaks upward.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+from marted.messages import DriveCommand, GimbalState, ImuSample, LidarScan, WheelOdometry
+
+if TYPE_CHECKING:
+    from marted.clock import Clock
+    from marted.config import Config
+
+
+class MartedError(Exception):
+    """Base of every error marted raises on purpose."""
+
+
+class DeviceError(MartedError):
+    """A device failed; ``device`` names it, the message says what to do."""
+
+    def __init__(self, device: str, message: str) -> None:
+        self.device = device
+        super().__init__(f"{device}: {message}")
+
+
+class DeviceNotFound(DeviceError):
+    """The device (or the library it needs) is not there."""
+
+
+class DeviceDetached(DeviceError):
+    """The device went away during a run."""
+
+
+class DeviceTimeout(DeviceError):
+    """The device stopped answering."""
+
+
+class ProtocolError(MartedError):
+    """Bytes on a wire that do not follow the protocol."""
+
+
+@runtime_checkable
+class Imu(Protocol):
+    """Phidgets 1044 or equivalent: samples at a fixed data interval, never dropped."""
+
+    data_interval_ms: int
+
+    async def start(self) -> None: ...
+    async def stop(self) -> None: ...
+    async def read(self) -> ImuSample:
+        """The next sample (in order). Raises DeviceDetached / DeviceTimeout."""
+        ...
+    async def zero_gyro(self) -> None:
+        """The device's own gyro zeroing; the rover must be still."""
+        ...
+
+
+@runtime_checkable
+class Gimbal(Protocol):
+    """The two servos of the LIDAR mount (roll outer, pitch inner)."""
+
+    async def start(self) -> None: ...
+    async def stop(self) -> None: ...
+    async def set_target(self, roll_rad: float, pitch_rad: float) -> None: ...
+    def state(self) -> GimbalState:
+        """Best estimate of the servo angles now (servos report no position: a slew model)."""
+        ...
+    async def park(self) -> None: ...
+
+
+@runtime_checkable
+class Lidar(Protocol):
+    """A 2D scanning LIDAR streaming scans (UTM-30LX-EW: 1081 steps, 25 ms)."""
+
+    async def start(self) -> None: ...
+    async def stop(self) -> None: ...
+    async def scan(self) -> LidarScan:
+        """The next complete scan. Raises DeviceTimeout / DeviceDetached."""
+        ...
+
+
+@runtime_checkable
+class Drive(Protocol):
+    """Skid-steer wheel speeds in, wheel odometry out; wheels stop without fresh commands."""
+
+    async def start(self) -> None: ...
+    async def stop(self) -> None: ...
+    async def send(self, command: DriveCommand) -> None: ...
+    def odometry(self) -> WheelOdometry:
+        """The latest odometry received (check ``t_s`` for freshness)."""
+        ...
+
+
+@dataclass
+class Devices:
+    imu: Imu
+    gimbal: Gimbal
+    lidar: Lidar
+    drive: Drive
+    # The simulated world when any backend is simulated (ground truth for tests and summaries).
+    rig: Any = None
+
+
+# name -> "module:factory"; a factory takes (config, clock, rig) and returns the device.
+BACKENDS: dict[str, dict[str, str]] = {
+    "imu": {"sim": "marted.sim.backends:SimImu", "phidget": "marted.drivers.phidget.imu:PhidgetImu"},
+    "gimbal": {"sim": "marted.sim.backends:SimGimbal",
+               "phidget": "marted.drivers.phidget.servo:PhidgetGimbal"},
+    "lidar": {"sim": "marted.sim.backends:SimLidar", "hokuyo": "marted.drivers.hokuyo.client:HokuyoLidar"},
+    "drive": {"sim": "marted.sim.backends:SimDrive", "can": "marted.drivers.can.driver:CanDrive"},
+}
+
+
+def _factory(seam: str, name: str) -> Any:
+    try:
+        target = BACKENDS[seam][name]
+    except KeyError as err:
+        raise MartedError(f"no {seam} backend named {name!r}; known: {sorted(BACKENDS[seam])}") from err
+    module_name, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module_name), attr)
+
+
+def open_devices(config: Config, clock: Clock, rig: Any = None) -> Devices:
+    """Build the four devices named in ``config.backends`` (not yet started)."""
+    b = config.backends
+    if rig is None and "sim" in (b.imu, b.gimbal, b.lidar, b.drive):
+        from marted.sim.rig import SimRig
+
+        rig = SimRig.from_config(config, clock)
+    return Devices(
+        imu=_factory("imu", b.imu)(config, clock, rig),
+        gimbal=_factory("gimbal", b.gimbal)(config, clock, rig),
+        lidar=_factory("lidar", b.lidar)(config, clock, rig),
+        drive=_factory("drive", b.drive)(config, clock, rig),
+        rig=rig,
+    )
