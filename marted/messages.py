@@ -89,7 +89,8 @@ class LidarScan:
 
     @property
     def valid(self) -> npt.NDArray[np.bool_]:
-        return self.codes == RangeCode.VALID
+        valid: npt.NDArray[np.bool_] = self.codes == RangeCode.VALID
+        return valid
 
 
 @dataclass(frozen=True, slots=True)

@@ -25,7 +25,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group.addoption("--hil-can", metavar="INTERFACE:CHANNEL", default="socketcan:can0",
                     help="python-can bus for --hil, e.g. socketcan:can0 or slcan:/dev/ttyACM0")
     group.addoption("--hil-imu", metavar="SERIAL", default="-1", help="Phidget 1044 serial (-1: any)")
-    group.addoption("--hil-servo", metavar="SERIAL", default="-1", help="Phidget servo board serial (-1: any)")
+    group.addoption("--hil-servo", metavar="SERIAL", default="-1",
+                    help="Phidget servo board serial (-1: any)")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -1,0 +1,91 @@
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+
+from marted.clock import LoopClock, ManualClock, VirtualTimeLoop, hold_time, run, sleep_until
+
+
+def test_manual_clock_never_goes_back() -> None:
+    c = ManualClock(1.0)
+    c.advance(0.5)
+    assert c.now_s() == pytest.approx(1.5)
+    with pytest.raises(ValueError, match="backwards"):
+        c.advance(-0.1)
+    with pytest.raises(ValueError, match="backwards"):
+        c.set(1.0)
+
+
+def test_virtual_loop_runs_ten_minutes_of_periodic_tasks_fast() -> None:
+    async def main() -> tuple[float, int, int]:
+        clock = LoopClock(asyncio.get_running_loop())
+        counts = {"imu": 0, "gimbal": 0}
+
+        async def periodic(name: str, period_s: float, n: int) -> None:
+            deadline = clock.now_s()
+            for _ in range(n):
+                deadline += period_s
+                await sleep_until(clock, deadline)
+                counts[name] += 1
+
+        t0 = clock.now_s()
+        await asyncio.gather(periodic("imu", 0.016, 37500), periodic("gimbal", 0.1, 6000))
+        return clock.now_s() - t0, counts["imu"], counts["gimbal"]
+
+    wall0 = time.perf_counter()
+    elapsed_s, imu, gimbal = run(main(), virtual=True)
+    wall_s = time.perf_counter() - wall0
+    assert elapsed_s == pytest.approx(600.0, abs=1e-6)
+    assert (imu, gimbal) == (37500, 6000)
+    assert wall_s < 60.0  # a generous ceiling: this is a correctness check, speed lives in the bench
+
+
+def test_virtual_time_is_frozen_while_held() -> None:
+    async def main() -> tuple[float, float]:
+        loop = asyncio.get_running_loop()
+        ticks = 0
+
+        async def ticker() -> None:
+            nonlocal ticks
+            while True:
+                await asyncio.sleep(0.016)
+                ticks += 1
+
+        task = asyncio.create_task(ticker())
+        await asyncio.sleep(0.1)
+        t_before = loop.time()
+        with hold_time(loop):
+            await loop.run_in_executor(None, time.sleep, 0.05)
+        t_after = loop.time()
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        return t_before, t_after
+
+    t_before, t_after = run(main(), virtual=True)
+    # Without the hold the ticker would have raced virtual time far ahead during the real 50 ms.
+    assert t_after - t_before < 0.02
+
+
+def test_virtual_loop_still_serves_real_sockets() -> None:
+    async def main() -> bytes:
+        async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            writer.write((await reader.readline()).upper())
+            await writer.drain()
+            writer.close()
+
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        writer.write(b"ping\n")
+        reply = await asyncio.wait_for(reader.readline(), timeout=5.0)
+        writer.close()
+        await writer.wait_closed()
+        server.close()
+        await server.wait_closed()
+        return reply
+
+    assert run(main(), virtual=True) == b"PING\n"
+    assert isinstance(VirtualTimeLoop(), asyncio.AbstractEventLoop)
