@@ -109,6 +109,10 @@ class ImuConfig(Section):
     attach_timeout_ms: Annotated[int, Field(ge=100)] = 5000
     # A sample older than this is stale: the attitude task declares a fault.
     stale_after_ms: Annotated[int, Field(ge=1)] = 200
+    # zeroGyro() takes the device this long (hardware.md s.4: 1-2 s, rover still).
+    zero_gyro_ms: Annotated[int, Field(ge=0, le=10_000)] = 2000
+    # Samples are never dropped; a backlog beyond this is counted and logged (reader too slow).
+    backlog_warn_samples: Annotated[int, Field(ge=10)] = 1000
 
 
 class ServoChannel(Section):
@@ -129,6 +133,8 @@ class GimbalConfig(Section):
     rate_dps: Pos = 260.0
     deadband_deg: NonNeg = 0.1
     attach_timeout_ms: Annotated[int, Field(ge=100)] = 5000
+    hub_port: int = -1  # RCC1000 on a VINT hub: its port; 1061: -1
+    accel_dps2: Pos = 20_000.0  # high: the velocity limit alone shapes the motion
 
 
 class LidarConfig(Section):
@@ -149,11 +155,26 @@ class LidarConfig(Section):
 
 
 class CanConfig(Section):
-    interface: str = "socketcan"  # socketcan | slcan | virtual | udp_multicast
+    # socketcan on the rover (bring can0 up outside the daemon); slcan: a serial port or a
+    # socket://host:port URL; virtual (one process) and udp_multicast (channel = group) in tests.
+    interface: Literal["socketcan", "slcan", "virtual", "udp_multicast"] = "socketcan"
     channel: str = "can0"
     bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 500_000
     dbc_path: str = "configs/marted_drive.dbc"
-    node_id: Annotated[int, Field(ge=0, le=15)] = 1
+    # CANopen node ids: heartbeats go out on 0x700 + node id.
+    node_id: Annotated[int, Field(ge=1, le=127)] = 1
+    controller_node_id: Annotated[int, Field(ge=1, le=127)] = 16
+    # Driver deadman: zero speed once the daemon has not updated the command for this long.
+    command_timeout_ms: Annotated[float, Field(ge=10, le=5000)] = 200.0
+    # No odometry for this long: the controller is silent, the driver stops and reports it.
+    odometry_timeout_ms: Annotated[float, Field(ge=10, le=5000)] = 200.0
+    heartbeat_period_ms: Annotated[float, Field(ge=10, le=10_000)] = 200.0
+    # After a bus error the drive stays stopped at least this long and until the controller is heard.
+    fault_hold_ms: Annotated[float, Field(ge=0, le=60_000)] = 500.0
+    reopen_initial_ms: Annotated[float, Field(ge=1)] = 100.0
+    reopen_max_ms: Annotated[float, Field(ge=1)] = 5000.0
+    udp_port: Annotated[int, Field(ge=1, le=65535)] = 43113  # udp_multicast only
+    slcan_sleep_after_open_s: Annotated[float, Field(ge=0, le=10)] = 0.0  # some adapters reset on open
 
 
 # ---------------------------------------------------------------------------------------------
@@ -182,6 +203,20 @@ class AttitudeConfig(Section):
     dt_min_ms: Pos = 1.0
     dt_max_ms: Pos = 100.0
     calibration_path: str = "calibration.json"  # relative to paths.state_dir
+    # Fused mode: quiet samples must last this long before bias tracking trusts stillness.
+    still_min_s: Pos = 0.5
+    # Sensor model the fused filter weighs with (Phidgets 1044 datasheet, hardware.md s.4).
+    gyro_noise_dps: Pos = 0.095  # white-noise sigma of one sample
+    gyro_bias_walk_dps: Pos = 0.0042  # bias random walk reached in 1 s
+    gyro_bias_init_dps: Pos = 0.05  # residual bias right after the device's zeroGyro
+    accel_noise_g: Pos = 280e-6
+    # Gravity-reference sigma while still (covers accelerations too small to flag motion) and
+    # while driving (linear accelerations over rough ground); innovations beyond the gate
+    # (in sigmas) are treated as acceleration and down-weighted.
+    still_accel_sigma_g: Pos = 0.002
+    drive_accel_sigma_g: Pos = 0.01
+    drive_accel_corr_s: Pos = 1.0  # how long driving accelerations last (their correlation time)
+    accel_gate: Annotated[float, Field(ge=1.0, le=10.0)] = 3.0
 
 
 class SassConfig(Section):
@@ -190,12 +225,41 @@ class SassConfig(Section):
     sweep_min_pitch_deg: float = -25.0
     sweep_max_pitch_deg: float = 5.0
     sweep_scans: Annotated[int, Field(ge=2, le=1000)] = 90
+    # Servo targets lead the attitude by this much (half the update period plus servo lag).
+    lead_ms: Annotated[float, Field(ge=0, le=500)] = 50.0
 
 
 class LocalizationConfig(Section):
-    split_threshold_m: Pos = 0.03
-    min_segment_points: Annotated[int, Field(ge=2)] = 12
+    # Line extraction (thesis 3.2). The split threshold sits at 5 sigma of the UTM-30LX range
+    # noise so noise alone rarely splits a wall; a corner or a pillar face always does.
+    split_threshold_m: Pos = 0.05
+    min_segment_points: Annotated[int, Field(ge=3)] = 12
+    min_range_m: Pos = 0.1
     max_range_m: Pos = 12.0
+    # Consecutive returns farther apart than this (plus a grazing-incidence allowance) start a
+    # new segment: an occluding edge.
+    break_distance_m: Pos = 0.2
+    # Map matching: a line within this angle of a wall direction may be that wall.
+    wall_angle_tolerance_deg: Annotated[float, Field(gt=0, le=30)] = 10.0
+    coarse_tolerance_m: Pos = 0.15  # inlier gate for unrefined candidates
+    inlier_tolerance_m: Pos = 0.05  # final inlier gate (5 sigma of the range noise)
+    min_axis_points: Annotated[int, Field(ge=3)] = 10  # inliers needed on x walls and on y walls
+    # Candidates scoring at least this fraction of the best are equally viable (symmetry).
+    viable_score_ratio: Annotated[float, Field(gt=0, le=1)] = 0.85
+    start_zone_margin_m: NonNeg = 0.25
+    max_yaw_hint_error_deg: Annotated[float, Field(gt=0, le=90)] = 45.0
+    # Added to the least-squares covariance: wall flatness and map errors the noise model lacks.
+    fix_sigma_floor_m: NonNeg = 0.003
+    fix_sigma_floor_deg: NonNeg = 0.05
+    # Pose tracker between fixes.
+    odometry_sigma_per_m: NonNeg = 0.05  # along-track error per metre of wheel travel
+    lateral_sigma_per_m: NonNeg = 0.02  # skid-steer side slip per metre
+    wheel_yaw_sigma_frac: NonNeg = 0.3  # skid-steer wheel yaw is poor: fraction of the turn
+    ahrs_yaw_sigma_deg: Pos = 0.5
+    ahrs_offset_walk_deg_sqrt_s: NonNeg = 0.02  # AHRS heading drift against the arena
+    ahrs_offset_sigma_deg: NonNeg = 2.0  # initial uncertainty of that offset
+    gate_chi2: Pos = 16.27  # 3 dof, 99.9 %
+    reset_after_rejections: Annotated[int, Field(ge=1)] = 3
 
 
 class PerceptionConfig(Section):
@@ -204,17 +268,46 @@ class PerceptionConfig(Section):
     tile_m: Pos = 1.0
     cluster_distance_m: Pos = 0.10
     min_cluster_points: Annotated[int, Field(ge=1)] = 4
+    # Thesis pipeline: RANSAC inlier distance, i.e. the obstacle threshold of section 4.3.
     obstacle_height_m: Pos = 0.075
+    ransac_iterations: Annotated[int, Field(ge=1, le=10_000)] = 100
     grid_resolution_m: Pos = 0.05
     seed: int = 0
+    # Both pipelines look this far (horizontally) from the sensor, inside the walls by the margin.
+    max_range_m: Annotated[float, Field(gt=0, le=30)] = 4.0
+    wall_margin_m: NonNeg = 0.10
+    # Default pipeline: height above / depth below the fitted ground that marks a cell.
+    rock_min_height_m: Annotated[float, Field(gt=0, le=0.5)] = 0.045
+    crater_min_depth_m: Annotated[float, Field(gt=0, le=0.5)] = 0.03
+    ground_block_m: Annotated[float, Field(gt=0, le=1.0)] = 0.20
+    ground_window_m: Annotated[float, Field(gt=0, le=5.0)] = 1.0
+    ground_inlier_m: Pos = 0.03
+    flat_cell_spread_m: Pos = 0.04
+    # Ground must lie within this of z = 0 (arena frame, or the CLI cloud convention).
+    ground_tolerance_m: Pos = 0.25
 
 
 class PlanningConfig(Section):
+    # Safety margin added to both inflation radii (Forward Grid: half the rover width; Turn Grid:
+    # the radius swept turning in place).
     margin_m: NonNeg = 0.05
+    # half_diagonal sqrt(L^2 + W^2)/2 covers the corners; half_length max(L, W)/2 is the thesis value.
     turn_radius: Literal["half_diagonal", "half_length"] = "half_diagonal"
+    # Cost of one 45 deg heading change, in metres of straight travel (fewest turns wins).
     turn_penalty_m: NonNeg = 2.0
+    # Tier 2 (and 3) shrink the safety margin to this fraction; the body radius never shrinks.
     tier2_margin_scale: Frac = 0.5
-    tier3_concave_cost: NonNeg = 5.0
+    # Tier 3 crosses concave cells shallower than rover.wheel_clearance_m at this cost per metre.
+    tier3_concave_cost: Annotated[float, Field(ge=1)] = 5.0
+    # Unknown cells: "traversable" at unknown_cost_factor per metre (the arena is mostly free and
+    # every sweep replans), or "blocked" (treated as convex obstacles and inflated).
+    unknown_policy: Literal["traversable", "blocked"] = "traversable"
+    unknown_cost_factor: Annotated[float, Field(ge=1)] = 1.5
+    # Cells outside the grid are walls (the grid covers the arena interior).
+    border_blocked: bool = True
+    # Where the rover cannot turn in place (outside the Turn Grid) at the start, or must arrive
+    # at a goal yaw there, a yaw this close to a 45 deg lattice heading counts as aligned.
+    align_tolerance_deg: Annotated[float, Field(ge=0, le=22.5)] = 10.0
 
 
 class MissionConfig(Section):
@@ -240,11 +333,30 @@ class SimTerrainConfig(Section):
     craters: Annotated[int, Field(ge=0, le=20)] = 2
     crater_diameter_m: tuple[Pos, Pos] = (0.25, 0.475)
     crater_depth_m: tuple[Pos, Pos] = (0.05, 0.15)
+    # Sinusoids summed for the undulations (random directions, wavelengths 0.7-1.4x the nominal).
+    undulation_components: Annotated[int, Field(ge=1, le=64)] = 8
+    # Rock profile z = h * (1 - (r/R)^n)^(1/n): n = 2 is a half ellipsoid, larger n is boxier.
+    rock_shape_exponent: Annotated[float, Field(ge=1.0, le=8.0)] = 2.0
+    # Height of a crater's raised rim as a fraction of its depth (0: no rim).
+    crater_rim_fraction: Frac = 0.1
+    # Random placement keeps every footprint this far from the side walls and from each other.
+    wall_margin_m: NonNeg = 0.25
+    obstacle_gap_m: NonNeg = 0.15
+
+    @model_validator(mode="after")
+    def _ranges_ordered(self) -> SimTerrainConfig:
+        for name in ("rock_diameter_m", "rock_height_m", "crater_diameter_m", "crater_depth_m"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name} needs (min, max) with min <= max (got {(lo, hi)})")
+        return self
 
 
 class SimImuConfig(Section):
     gyro_noise_dps: NonNeg = 0.095
     gyro_bias_dps: NonNeg = 0.05  # per-axis sigma of the turn-on bias after zeroing
+    gyro_unzeroed_bias_dps: NonNeg = 0.3  # per-axis sigma of the power-on bias before any zeroing
+    zero_duration_ms: Pos = 2000.0  # how long the device's zeroGyro takes (1-2 s, hardware.md)
     gyro_bias_walk_dps: NonNeg = 0.0042  # drift class: bias random-walk sigma reached in 1 s
     accel_noise_g: NonNeg = 280e-6
     # The thesis saw an unstable drift the first 2 minutes after zeroing (figure 2.5).
@@ -255,15 +367,30 @@ class SimImuConfig(Section):
 
 class SimLidarConfig(Section):
     range_noise_m: NonNeg = 0.010
+    # Fraction of beams lost to suspended dust; of those, this fraction returns a short spurious
+    # range (a dust cloud near the sensor) instead of a measurement-error code.
     dust_dropout: Frac = 0.0
+    dust_spurious_fraction: Frac = 0.5
+    dust_spurious_max_m: Pos = 1.5
     min_range_m: Pos = 0.1
     max_range_m: Pos = 30.0
+
+    @model_validator(mode="after")
+    def _range_ordered(self) -> SimLidarConfig:
+        if not self.min_range_m < self.dust_spurious_max_m <= self.max_range_m:
+            raise ValueError("needs min_range_m < dust_spurious_max_m <= max_range_m")
+        return self
 
 
 class SimDriveConfig(Section):
     deadman_ms: Pos = 250.0
     slip: Frac = 0.03  # fraction of wheel speed lost to skid (random per run)
-    physics_step_ms: Pos = 4.0
+    slip_jitter: Frac = 0.2  # step-to-step variation of the slip, relative to it
+    physics_step_ms: Annotated[float, Field(gt=0, le=20)] = 4.0
+    # The motor controllers brake this hard when the deadman trips (commands go stale).
+    brake_decel_m_s2: Pos = 3.0
+    # Low-pass of the body's linear acceleration (tyres and frame flex smooth terrain steps).
+    accel_filter_ms: NonNeg = 40.0
 
 
 class SimFaultsConfig(Section):
@@ -277,14 +404,30 @@ class SimFaultsConfig(Section):
     can_silence_for_s: float = -1.0
 
 
+class SimStartConfig(Section):
+    """Start pose of the simulated rover; any key left out is drawn from the run's seed.
+
+    As in the RMC rules: a random position in the starting zone, heading one of the four cardinal
+    directions (the footprint stays inside the zone with ``margin_m`` to spare).
+    """
+
+    x_m: float | None = None
+    y_m: float | None = None
+    yaw_deg: float | None = None
+    margin_m: NonNeg = 0.05
+
+
 class SimConfig(Section):
     seed: int = 0
+    start: SimStartConfig = SimStartConfig()
     terrain: SimTerrainConfig = SimTerrainConfig()
     imu: SimImuConfig = SimImuConfig()
     lidar: SimLidarConfig = SimLidarConfig()
     drive: SimDriveConfig = SimDriveConfig()
     faults: SimFaultsConfig = SimFaultsConfig()
-    # Walls with a gap (entrance) and boxes the a priori map does not know (pillars).
+    # Walls with a gap (entrance) and boxes the a priori map does not know (pillars). The gap is
+    # (wall, start, length): it covers the wall's arena coordinate (x for "right"/"left", y for
+    # "start"/"far") from start to start + length; "none" keeps every wall whole.
     entrance_gap: tuple[Literal["left", "right", "start", "far", "none"], NonNeg, NonNeg] = ("none", 0.0, 0.0)
     unmapped_boxes: tuple[Box, ...] = ()
 

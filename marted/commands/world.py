@@ -1,0 +1,69 @@
+"""``marted world``: generate a seeded arena and write ``world.png`` and ``world.json``.
+
+Optionally also a simulated LIDAR sweep from a still rover (``--sweep X Y YAW_DEG``), drawn on
+the picture and written as ``sweep.json`` (points in the arena frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from marted.commands import add_config_argument, config_from_args
+
+NAME = "world"
+HELP = "generate the simulated arena for a seed and write DIR/world.png and DIR/world.json"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=None, help="terrain seed (default: sim.seed of the config)")
+    parser.add_argument("--out", metavar="DIR", required=True, help="output directory (created if missing)")
+    parser.add_argument("--sweep", nargs=3, type=float, metavar=("X_M", "Y_M", "YAW_DEG"), default=None,
+                        help="also simulate a LIDAR sweep (sass.sweep_* pitches) from a still rover there")
+    parser.add_argument("--px-per-m", type=float, default=100.0, help="picture scale (default 100)")
+    add_config_argument(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import math
+    from pathlib import Path
+
+    import numpy as np
+
+    from marted.sim.render import render_world, save_png
+    from marted.sim.world import World
+
+    config = config_from_args(args)
+    seed = config.sim.seed if args.seed is None else args.seed
+    if not 20.0 <= args.px_per_m <= 400.0:
+        print(f"marted world: --px-per-m must be within 20..400 (got {args.px_per_m})")
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    world = World.generate(config, seed)
+    points = None
+    sensor_xy = None
+    summary: dict[str, object] = {"seed": seed, "rocks": len(world.rocks), "craters": len(world.craters)}
+    if args.sweep is not None:
+        from marted.sim.lidar_model import scan_points, simulate_sweep
+
+        x_m, y_m, yaw_deg = args.sweep
+        if not (math.isfinite(x_m) and math.isfinite(y_m) and world.arena.inside(x_m, y_m)):
+            print(f"marted world: --sweep position ({x_m}, {y_m}) is not inside the arena")
+            return 2
+        s = config.sass
+        # Positive gimbal pitch tilts the beam down; the sweep limits are angles above horizontal.
+        pitches = -np.radians(np.linspace(s.sweep_max_pitch_deg, s.sweep_min_pitch_deg, s.sweep_scans))
+        rng = np.random.default_rng(seed)
+        sweep = simulate_sweep(world, x_m, y_m, math.radians(yaw_deg), list(pitches), rng, config)
+        points = np.concatenate([scan_points(r, R, p) for R, p, r, _ in sweep])
+        sensor_xy = (float(sweep[0][1][0]), float(sweep[0][1][1]))
+        (out / "sweep.json").write_text(json.dumps({
+            "seed": seed, "rover": {"x_m": x_m, "y_m": y_m, "yaw_deg": yaw_deg},
+            "points_m": np.round(points, 4).tolist()}) + "\n", encoding="utf-8")
+        summary["sweep_points"] = len(points)
+    (out / "world.json").write_text(json.dumps(world.to_json(), indent=2) + "\n", encoding="utf-8")
+    save_png(render_world(world, args.px_per_m, points, sensor_xy), str(out / "world.png"))
+    summary["out"] = str(out)
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,176 @@
+"""The Hokuyo UTM-30LX-EW as a measurement model: sensor pose, beam geometry, ranges and codes.
+
+Step geometry per hardware.md section 2: 1081 steps (0..1080), step ``i`` at angle
+``(i - 540) * 2*pi/1440`` counter-clockwise about the sensor z axis, step 540 along sensor x.
+A beam is cast in 3D (:mod:`marted.sim.raycast`) from the sensor pose, which is built in the
+order of the frames in :mod:`marted.messages`: body pose ``R_body = Rz(yaw) Ry(pitch) Rx(roll)``
+with its origin on the ground, then the mount offset ``(lidar_forward_m, 0, lidar_height_m)``
+in the body, then the gimbal ``R_sensor_in_body = Rx(gimbal_roll) Ry(gimbal_pitch)``. With the
+right-hand rule about y in a z-up frame a POSITIVE gimbal pitch tilts the beam DOWN.
+
+Measurement model: the true distance plus Gaussian noise of ``range_noise_m``; a measured
+distance below ``min_range_m`` is reported as TOO_NEAR, no surface within ``max_range_m`` as
+NO_OBJECT; a fraction ``dust_dropout`` of beams is lost to dust, of which
+``dust_spurious_fraction`` return a short spurious distance (a dust cloud between the sensor and
+the target) and the rest the MEASUREMENT_ERROR code.
+
+Fidelity: the 25 ms sweep is treated as instantaneous (no motion skew within a scan); no beam
+divergence (about 0.25 deg on the real sensor), no mixed pixels at edges, no range bias that
+depends on distance, incidence or reflectivity, no intensity and no multi-echo; dust is
+independent per beam (real dust comes in clouds); sunlight interference is not modelled.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from marted.config import Config, RoverConfig, SimLidarConfig
+from marted.messages import RangeCode
+from marted.sim.world import World
+
+FloatArray = npt.NDArray[np.float64]
+UInt8Array = npt.NDArray[np.uint8]
+
+N_STEPS = 1081
+FRONT_STEP = 540
+STEPS_PER_REV = 1440
+ANGLE_INCREMENT_RAD = 2.0 * math.pi / STEPS_PER_REV
+# Cast a little past the maximum range so noise can push a far return over the limit.
+_CAST_MARGIN_M = 1.0
+
+
+def rot_x(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def step_angles_rad(first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatArray:
+    """Beam angles of steps ``first_step..last_step`` (inclusive), hardware.md section 2."""
+    _check_steps(first_step, last_step)
+    steps = np.arange(first_step, last_step + 1, dtype=np.float64)
+    return np.asarray((steps - FRONT_STEP) * ANGLE_INCREMENT_RAD, dtype=np.float64)
+
+
+def _check_steps(first_step: int, last_step: int) -> None:
+    if not (0 <= first_step <= last_step <= N_STEPS - 1):
+        raise ValueError(f"steps must satisfy 0 <= first_step <= last_step <= {N_STEPS - 1} "
+                         f"(got {first_step}, {last_step})")
+
+
+def _check_pose(R: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray]:
+    Ra = np.asarray(R, dtype=np.float64)
+    pa = np.asarray(p, dtype=np.float64).reshape(-1)
+    if Ra.shape != (3, 3) or pa.shape != (3,):
+        raise ValueError(f"sensor pose needs R of shape (3, 3) and p of shape (3,) (got {Ra.shape}, {pa.shape})")
+    if not (np.all(np.isfinite(Ra)) and np.all(np.isfinite(pa))):
+        raise ValueError("sensor pose holds non-finite values")
+    return Ra, pa
+
+
+def sensor_pose(x_m: float, y_m: float, z_m: float, roll_rad: float, pitch_rad: float, yaw_rad: float,
+                gimbal_roll_rad: float, gimbal_pitch_rad: float,
+                rover: RoverConfig) -> tuple[FloatArray, FloatArray]:
+    """``(R_sensor_to_arena, p_sensor_arena)`` from the body pose and the gimbal angles."""
+    values = (x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad, gimbal_roll_rad, gimbal_pitch_rad)
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"sensor_pose needs finite pose and gimbal angles (got {values})")
+    R_body = rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
+    mount_body = np.array([rover.lidar_forward_m, 0.0, rover.lidar_height_m])
+    p = np.array([x_m, y_m, z_m]) + R_body @ mount_body
+    R = R_body @ rot_x(gimbal_roll_rad) @ rot_y(gimbal_pitch_rad)
+    return R, p
+
+
+def beam_dirs(R: FloatArray, first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatArray:
+    """Unit beam directions in the arena frame (N x 3): ``R @ (cos a, sin a, 0)``."""
+    a = step_angles_rad(first_step, last_step)
+    local = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
+    return np.asarray(local @ np.asarray(R, dtype=np.float64).T)
+
+
+def true_ranges(world: World, R: FloatArray, p: FloatArray, lidar: SimLidarConfig,
+                first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatArray:
+    """Noise-free distance of every beam to the first surface, ``inf`` beyond the cast limit."""
+    Ra, pa = _check_pose(R, p)
+    return world.scene.cast(pa, beam_dirs(Ra, first_step, last_step), lidar.max_range_m + _CAST_MARGIN_M)
+
+
+def apply_sensor_model(t_true_m: FloatArray, rng: np.random.Generator,
+                       lidar: SimLidarConfig) -> tuple[FloatArray, UInt8Array]:
+    """Noise, range limits and dust applied to true distances -> (ranges_m NaN-invalid, codes)."""
+    n = t_true_m.shape[0]
+    meas = t_true_m + lidar.range_noise_m * rng.standard_normal(n)
+    codes = np.full(n, RangeCode.VALID, dtype=np.uint8)
+    if lidar.dust_dropout > 0.0:
+        lost = rng.random(n) < lidar.dust_dropout
+        spurious = lost & (rng.random(n) < lidar.dust_spurious_fraction)
+        # A dust return lies between the sensor and whatever the beam would have hit.
+        far = np.minimum(lidar.dust_spurious_max_m, t_true_m)
+        short = lidar.min_range_m + rng.random(n) * np.maximum(far - lidar.min_range_m, 0.0)
+        meas = np.where(spurious, short, meas)
+        codes[lost & ~spurious] = RangeCode.MEASUREMENT_ERROR
+    valid = codes == RangeCode.VALID
+    codes[valid & ~(meas <= lidar.max_range_m)] = RangeCode.NO_OBJECT  # inf and NaN included
+    codes[valid & (meas < lidar.min_range_m)] = RangeCode.TOO_NEAR
+    ranges = np.where(codes == RangeCode.VALID, meas, np.nan)
+    return ranges, codes
+
+
+def simulate_scan(world: World, R: FloatArray, p: FloatArray, rng: np.random.Generator, lidar: SimLidarConfig,
+                  first_step: int = 0, last_step: int = N_STEPS - 1) -> tuple[FloatArray, UInt8Array]:
+    """One scan of steps ``first_step..last_step`` from sensor pose (R, p)."""
+    return apply_sensor_model(true_ranges(world, R, p, lidar, first_step, last_step), rng, lidar)
+
+
+def scan_points(ranges_m: FloatArray, R: FloatArray, p: FloatArray, first_step: int = 0) -> FloatArray:
+    """Arena-frame points (N x 3) of the finite ranges of a scan starting at ``first_step``."""
+    Ra, pa = _check_pose(R, p)
+    r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
+    if r.size == 0:
+        return np.zeros((0, 3))
+    dirs = beam_dirs(Ra, first_step, first_step + r.size - 1)
+    ok = np.isfinite(r)
+    return np.asarray(pa + dirs[ok] * r[ok, None])
+
+
+def simulate_sweep(world: World, x_m: float, y_m: float, yaw_rad: float, pitches_rad: Sequence[float],
+                   rng: np.random.Generator, config: Config, roll_rad: float = 0.0, pitch_rad: float = 0.0,
+                   z_m: float | None = None, gimbal_roll_rad: float = 0.0,
+                   ) -> list[tuple[FloatArray, FloatArray, FloatArray, UInt8Array]]:
+    """A 3D sweep from a still rover: one full scan per gimbal pitch in ``pitches_rad``.
+
+    The body stands at (x, y) with the given attitude, on the floor unless ``z_m`` is given.
+    Returns ``[(R, p, ranges_m, codes), ...]`` in the order of ``pitches_rad``.
+    """
+    if len(pitches_rad) == 0:
+        return []
+    z = float(world.height_at(x_m, y_m)) if z_m is None else z_m
+    poses = [sensor_pose(x_m, y_m, z, roll_rad, pitch_rad, yaw_rad, gimbal_roll_rad, float(g), config.rover)
+             for g in pitches_rad]
+    a = step_angles_rad()
+    local = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
+    Rs = np.stack([R for R, _ in poses])
+    ps = np.stack([pp for _, pp in poses])
+    dirs = np.einsum("kab,nb->kna", Rs, local).reshape(-1, 3)
+    origins = np.repeat(ps, a.size, axis=0)
+    lidar = config.sim.lidar
+    t_true = world.scene.cast(origins, dirs, lidar.max_range_m + _CAST_MARGIN_M).reshape(len(poses), a.size)
+    out = []
+    for k, (R, pp) in enumerate(poses):
+        ranges, codes = apply_sensor_model(t_true[k], rng, lidar)
+        out.append((R, pp, ranges, codes))
+    return out
