@@ -11,6 +11,7 @@ does not appear here as a periodic step: it runs in an executor so it never dela
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -63,10 +64,8 @@ class TaskRunner:
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
-            try:
+            with contextlib.suppress(asyncio.CancelledError):
                 await t
-            except asyncio.CancelledError:
-                pass
         self._tasks.clear()
 
     def healthy(self, now_s: float, stale_factor: float = 5.0) -> bool:

@@ -1,4 +1,8 @@
-"""Every package directory is listed in pyproject (find() cannot see drivers/ as marted.drivers)."""
+"""Every package directory is listed in pyproject (find() cannot see drivers/ as marted.drivers).
+
+marted/drivers is a symlink to ../drivers so that mypy and editors resolve marted.drivers too;
+wheels are built from the package-dir mapping.
+"""
 
 from __future__ import annotations
 
@@ -21,4 +25,4 @@ def test_every_subpackage_is_listed() -> None:
 def test_drivers_import_as_marted_drivers() -> None:
     import marted.drivers
 
-    assert Path(marted.drivers.__file__).parent == REPO / "drivers"
+    assert Path(marted.drivers.__file__).resolve().parent == REPO / "drivers"

@@ -1,0 +1,496 @@
+"""Hokuyo UTM-30LX-EW over TCP: an asyncio SCIP 2.0 client implementing :class:`marted.hal.Lidar`.
+
+The client only moves bytes; framing, sums and decoding are in :mod:`.codec`. One reader task per
+connection cuts the stream into replies and routes them: a data reply of the MD stream (status
+99) becomes a :class:`LidarScan` in a small queue, any other reply resolves the command that is
+waiting for its echo. A connection lost (closed, reset, silent for ``silence_timeout_ms``) is
+re-opened by a named task with exponential backoff, repeating identification, time sync and the
+stream. A scan with a bad sum char is counted, logged and skipped; the stream goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections import deque
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import structlog
+
+from marted.clock import Clock
+from marted.config import Config
+from marted.hal import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout, MartedError
+from marted.messages import LidarScan
+
+from .codec import (
+    DMIN_MM,
+    FRONT_STEP,
+    STEPS_PER_REV,
+    STREAM_CODES,
+    ChecksumError,
+    FramingError,
+    Reply,
+    ReplyFramer,
+    ScanData,
+    ScipError,
+    SensorTimeMapper,
+    TimeSync,
+    check_status,
+    check_sum,
+    decode_int,
+    decode_scan,
+    distances_to_ranges,
+    encode_command,
+    estimate_time_offset,
+    gd_params,
+    md_params,
+    parse_info,
+    parse_reply,
+)
+
+SCAN_QUEUE_SCANS = 8  # about 200 ms of scans; a slower consumer gets the newest ones
+
+
+@dataclass(frozen=True, slots=True)
+class SensorInfo:
+    """What VV, PP and II report (``KEY -> VALUE``)."""
+
+    version: Mapping[str, str]
+    parameters: Mapping[str, str]
+    state: Mapping[str, str]
+
+    def _int(self, key: str, default: int) -> int:
+        try:
+            return int(self.parameters.get(key, default))
+        except ValueError:
+            return default
+
+    @property
+    def model(self) -> str:
+        return self.parameters.get("MODL", "")
+
+    @property
+    def serial(self) -> str:
+        return self.version.get("SERI", "")
+
+    @property
+    def dmin_mm(self) -> int:
+        return self._int("DMIN", DMIN_MM)
+
+    @property
+    def steps_per_rev(self) -> int:
+        return self._int("ARES", STEPS_PER_REV)
+
+    @property
+    def front_step(self) -> int:
+        return self._int("AFRT", FRONT_STEP)
+
+    @property
+    def scan_period_s(self) -> float:
+        return 60.0 / max(1, self._int("SCAN", 2400))
+
+
+@dataclass
+class LidarStats:
+    """Counters of what the client saw (mutable, read them any time)."""
+
+    scans: int = 0
+    checksum_errors: int = 0
+    protocol_errors: int = 0
+    unexpected_replies: int = 0
+    scans_dropped: int = 0  # the consumer was slower than the sensor
+    disconnects: int = 0
+    reconnects: int = 0
+    reconnect_failures: int = 0
+    clock_corrections: int = 0
+
+
+class _Link:
+    """One TCP connection: the reader task, the commands waiting for replies, the stream flag."""
+
+    def __init__(self, lidar: HokuyoLidar, reader: asyncio.StreamReader,
+                 writer: asyncio.StreamWriter) -> None:
+        self._lidar = lidar
+        self._reader = reader
+        self._writer = writer
+        self._framer = ReplyFramer()
+        self._pending: deque[tuple[bytes, asyncio.Future[Reply]]] = deque()
+        self.streaming = False
+        self.reason: DeviceError | None = None
+        self._closed = asyncio.Event()
+        self._task = asyncio.create_task(self._read_loop(), name="hokuyo-reader")
+
+    @property
+    def is_closed(self) -> bool:
+        return self._closed.is_set()
+
+    async def wait_closed(self) -> DeviceError:
+        await self._closed.wait()
+        assert self.reason is not None
+        return self.reason
+
+    async def request(self, command: bytes) -> Reply:
+        """Send one command line and wait for the reply that echoes it."""
+        lidar = self._lidar
+        if self.reason is not None:
+            raise type(self.reason)(lidar.device, _message(self.reason))
+        echo = command.rstrip(b"\n")
+        future: asyncio.Future[Reply] = asyncio.get_running_loop().create_future()
+        entry = (echo, future)
+        self._pending.append(entry)
+        try:
+            self._writer.write(command)
+            await self._writer.drain()
+            return await asyncio.wait_for(future, lidar.silence_s)
+        except TimeoutError as err:
+            raise DeviceTimeout(lidar.device, f"no reply to {echo.decode()!r} within "
+                                              f"{lidar.silence_s * 1000:.0f} ms") from err
+        except (ConnectionError, OSError) as err:
+            raise DeviceDetached(lidar.device, f"connection lost while sending {echo.decode()!r}: {err}") from err
+        finally:
+            with contextlib.suppress(ValueError):
+                self._pending.remove(entry)
+            if not future.done():
+                future.cancel()
+
+    async def close(self) -> None:
+        if not self._task.done():
+            self._task.cancel()
+        await asyncio.wait([self._task])
+        self._finish(DeviceDetached(self._lidar.device, "closed by the host"))
+        with contextlib.suppress(ConnectionError, OSError):
+            await self._writer.wait_closed()
+
+    def _finish(self, reason: DeviceError) -> None:
+        if self.reason is None:
+            self.reason = reason
+        for _, future in self._pending:
+            if not future.done():
+                future.set_exception(type(reason)(self._lidar.device, _message(reason)))
+        self._writer.close()
+        self._closed.set()
+
+    async def _read_loop(self) -> None:
+        lidar = self._lidar
+        reason: DeviceError
+        try:
+            while True:
+                try:
+                    data = await asyncio.wait_for(self._reader.read(65536), lidar.silence_s)
+                except TimeoutError:
+                    if self.streaming or self._pending:
+                        reason = DeviceTimeout(lidar.device, f"silent for {lidar.silence_s * 1000:.0f} ms")
+                        break
+                    continue
+                if not data:
+                    reason = DeviceDetached(lidar.device, "connection closed by the sensor")
+                    break
+                for item in self._framer.feed(data):
+                    if isinstance(item, FramingError):
+                        lidar._protocol_error(item, b"")
+                    else:
+                        self._dispatch(item)
+        except (ConnectionError, OSError) as err:
+            reason = DeviceDetached(lidar.device, f"connection lost: {err}")
+        # A silent or broken peer: drop the connection so the reconnect task takes over.
+        self._finish(reason)
+
+    def _dispatch(self, raw: bytes) -> None:
+        lidar = self._lidar
+        echo = raw.split(b"\n", 1)[0]
+        try:
+            reply = parse_reply(raw)
+        except ScipError as err:
+            if isinstance(err, ChecksumError):
+                lidar._checksum_error(err, echo)
+            else:
+                lidar._protocol_error(err, echo)
+            self._fail_pending(echo, err)
+            return
+        if reply.status == "99" and reply.code in STREAM_CODES:
+            lidar._on_stream_reply(reply)
+            return
+        for e, future in self._pending:
+            if e == reply.echo and not future.done():
+                future.set_result(reply)
+                return
+        lidar.stats.unexpected_replies += 1
+        lidar._log.warning("lidar unexpected reply", echo=echo[:32].decode("ascii", "replace"),
+                           status=reply.status)
+
+    def _fail_pending(self, echo: bytes, err: ScipError) -> None:
+        for e, future in self._pending:
+            if e == echo and not future.done():
+                future.set_exception(err)
+                return
+
+
+def _message(err: DeviceError) -> str:
+    text = str(err)
+    prefix = f"{err.device}: "
+    return text[len(prefix):] if text.startswith(prefix) else text
+
+
+class HokuyoLidar:
+    """A UTM-30LX-EW on the network, as the daemon's :class:`marted.hal.Lidar`.
+
+    ``start()`` connects, identifies the sensor, syncs time and starts the MD stream of the
+    configured steps; ``scan()`` returns the next scan. ``identify``, ``sync_time``, ``laser_on``,
+    ``laser_off``, ``get_scan`` (GD), ``start_streaming`` and ``stop_streaming`` (QT) are there
+    for tools and tests.
+    """
+
+    def __init__(self, config: Config, clock: Clock, rig: Any = None) -> None:
+        del rig  # a real sensor needs no simulator
+        self._cfg = config.lidar
+        self._clock = clock
+        self.device = f"lidar {self._cfg.host}:{self._cfg.port}"
+        self.silence_s = self._cfg.silence_timeout_ms * 1e-3
+        self.stats = LidarStats()
+        self.info: SensorInfo | None = None
+        self.time_sync: TimeSync | None = None
+        self._sensor_clock: SensorTimeMapper | None = None
+        self._link: _Link | None = None
+        self._loss_reason: DeviceError | None = None
+        self._want_stream = False
+        self._supervisor: asyncio.Task[None] | None = None
+        self._scans: asyncio.Queue[LidarScan] = asyncio.Queue(maxsize=SCAN_QUEUE_SCANS)
+        self._log = structlog.get_logger("marted.drivers.hokuyo").bind(
+            host=self._cfg.host, port=self._cfg.port)
+
+    # -- Lidar ------------------------------------------------------------------------------
+
+    async def start(self, stream: bool = True) -> None:
+        """Connect (DeviceNotFound if the sensor cannot be reached) and set up; idempotent."""
+        if self._supervisor is not None:
+            return
+        self._want_stream = stream
+        await self._open()
+        self._supervisor = asyncio.create_task(self._supervise(), name="hokuyo-reconnect")
+
+    async def stop(self) -> None:
+        """Stop the stream (QT, best effort), close the connection, end every task."""
+        self._want_stream = False
+        if self._supervisor is not None:
+            self._supervisor.cancel()
+            await asyncio.wait([self._supervisor])
+            self._supervisor = None
+        link, self._link = self._link, None
+        if link is not None:
+            if not link.is_closed:
+                with contextlib.suppress(MartedError):
+                    await link.request(encode_command("QT"))
+            await link.close()
+
+    async def scan(self) -> LidarScan:
+        """The next streamed scan; DeviceTimeout after ``silence_timeout_ms`` without one."""
+        if self._supervisor is None:
+            raise DeviceError(self.device, "not started: call start() first")
+        if self._scans.empty() and not self._want_stream:
+            raise DeviceError(self.device, "not streaming: call start_streaming() first")
+        try:
+            return await asyncio.wait_for(self._scans.get(), self.silence_s)
+        except TimeoutError as err:
+            waited = f"no scan for {self.silence_s * 1000:.0f} ms"
+            if self._link is None and isinstance(self._loss_reason, DeviceDetached):
+                raise DeviceDetached(self.device, f"{waited}: {_message(self._loss_reason)}; "
+                                                  "reconnecting") from err
+            raise DeviceTimeout(self.device, waited) from err
+
+    # -- commands ---------------------------------------------------------------------------
+
+    async def identify(self) -> SensorInfo:
+        """VV, PP and II; checks that the configured steps exist on this sensor."""
+        link = self._require_link()
+        version = parse_info(self._ok(await link.request(encode_command("VV"))))
+        parameters = parse_info(self._ok(await link.request(encode_command("PP"))))
+        state = parse_info(self._ok(await link.request(encode_command("II"))))
+        info = SensorInfo(version, parameters, state)
+        amin, amax = info._int("AMIN", 0), info._int("AMAX", 1080)
+        if not amin <= self._cfg.first_step <= self._cfg.last_step <= amax:
+            raise DeviceError(self.device, f"{info.model or 'sensor'} measures steps {amin}..{amax}; "
+                                           f"[lidar] first_step/last_step ask for "
+                                           f"{self._cfg.first_step}..{self._cfg.last_step}")
+        self.info = info
+        return info
+
+    async def sync_time(self, samples: int = 5) -> TimeSync:
+        """Offset of the sensor counter against the host clock (TM0, ``samples`` x TM1, TM2)."""
+        link = self._require_link()
+        self._ok(await link.request(encode_command("TM", "0")), ("00", "02"))
+        readings: list[tuple[float, int, float]] = []
+        try:
+            for _ in range(max(1, samples)):
+                send_s = self._clock.now_s()
+                reply = await link.request(encode_command("TM", "1"))
+                receive_s = self._clock.now_s()
+                self._ok(reply)
+                lines = reply.lines()
+                if len(lines) != 1 or len(lines[0]) != 5:
+                    raise FramingError(f"TM1 reply needs one 4-char timestamp line (got {reply.data!r})")
+                readings.append((send_s, decode_int(check_sum(lines[0])), receive_s))
+        finally:
+            if not link.is_closed:
+                with contextlib.suppress(MartedError):
+                    self._ok(await link.request(encode_command("TM", "2")), ("00", "03"))
+        sync = estimate_time_offset(readings)
+        self.time_sync = sync
+        self._sensor_clock = SensorTimeMapper(sync)
+        self._log.info("lidar time synced", offset_s=round(sync.offset_s, 6),
+                       round_trip_ms=round(sync.round_trip_s * 1000, 3))
+        return sync
+
+    async def laser_on(self) -> None:
+        """BM (``02`` means it was on already)."""
+        self._ok(await self._require_link().request(encode_command("BM")), ("00", "02"))
+
+    async def laser_off(self) -> None:
+        """QT: laser off, any stream stopped."""
+        link = self._require_link()
+        self._want_stream = False
+        link.streaming = False
+        self._ok(await link.request(encode_command("QT")))
+
+    async def start_streaming(self) -> None:
+        """MD over the configured steps until QT (the sensor switches the laser on itself)."""
+        self._want_stream = True
+        await self._start_stream(self._require_link())
+
+    async def stop_streaming(self) -> None:
+        """QT while streaming; scans already on the wire stay in the queue."""
+        await self.laser_off()
+
+    async def get_scan(self) -> LidarScan:
+        """One GD scan of the configured steps (switches the laser on first)."""
+        link = self._require_link()
+        await self.laser_on()
+        reply = await link.request(encode_command("GD", gd_params(self._cfg.first_step, self._cfg.last_step)))
+        arrival_s = self._clock.now_s()
+        try:
+            data = decode_scan(reply)
+        except ChecksumError as err:
+            self._checksum_error(err, reply.echo)
+            raise
+        except ScipError as err:
+            self._protocol_error(err, reply.echo)
+            raise
+        return self._to_scan(data, arrival_s)
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _require_link(self) -> _Link:
+        link = self._link
+        if link is None or link.is_closed:
+            reason = f" ({_message(self._loss_reason)})" if self._loss_reason else ""
+            raise DeviceDetached(self.device, f"not connected{reason}")
+        return link
+
+    @staticmethod
+    def _ok(reply: Reply, ok: Iterable[str] = ("00",)) -> Reply:
+        check_status(reply, ok)
+        return reply
+
+    async def _start_stream(self, link: _Link) -> None:
+        params = md_params(self._cfg.first_step, self._cfg.last_step)
+        self._ok(await link.request(encode_command("MD", params)))
+        link.streaming = True
+
+    async def _open(self) -> None:
+        cfg = self._cfg
+        try:
+            reader, writer = await asyncio.wait_for(
+                asyncio.open_connection(cfg.host, cfg.port), cfg.connect_timeout_ms * 1e-3)
+        except (OSError, TimeoutError) as err:
+            raise DeviceNotFound(self.device, f"cannot connect ({err or 'timed out'}): check the "
+                                              "sensor's power and cable and [lidar] host/port") from err
+        link = _Link(self, reader, writer)
+        self._link = link
+        try:
+            await self.identify()
+            await self.sync_time()
+            if self._want_stream:
+                await self._start_stream(link)
+        except BaseException:
+            self._link = None
+            await link.close()
+            raise
+        self._log.info("lidar connected", model=self.info.model if self.info else "",
+                       serial=self.info.serial if self.info else "", streaming=self._want_stream)
+
+    async def _supervise(self) -> None:
+        cfg = self._cfg
+        backoff_s = cfg.reconnect_initial_ms * 1e-3
+        while True:
+            link = self._link
+            if link is not None:
+                reason = await link.wait_closed()
+                self._link = None
+                self._loss_reason = reason
+                self.stats.disconnects += 1
+                self._log.warning("lidar connection lost", reason=_message(reason))
+            await asyncio.sleep(backoff_s)
+            try:
+                await self._open()
+            except MartedError as err:
+                self.stats.reconnect_failures += 1
+                self._log.warning("lidar reconnect failed", error=str(err), retry_in_ms=round(backoff_s * 2000))
+                backoff_s = min(2.0 * backoff_s, cfg.reconnect_max_ms * 1e-3)
+                continue
+            self.stats.reconnects += 1
+            backoff_s = cfg.reconnect_initial_ms * 1e-3
+            self._log.info("lidar reconnected", reconnects=self.stats.reconnects)
+
+    def _on_stream_reply(self, reply: Reply) -> None:
+        arrival_s = self._clock.now_s()
+        try:
+            data = decode_scan(reply)
+        except ChecksumError as err:
+            self._checksum_error(err, reply.echo)
+            return
+        except ScipError as err:
+            self._protocol_error(err, reply.echo)
+            return
+        scan = self._to_scan(data, arrival_s)
+        if self._scans.full():
+            self._scans.get_nowait()
+            self.stats.scans_dropped += 1
+        self._scans.put_nowait(scan)
+
+    def _to_scan(self, data: ScanData, arrival_s: float) -> LidarScan:
+        info = self.info
+        ares = info.steps_per_rev if info else STEPS_PER_REV
+        front = info.front_step if info else FRONT_STEP
+        step_rad = 2.0 * math.pi / ares
+        req = data.request
+        cluster = max(1, req.cluster)
+        if self._sensor_clock is None:
+            t_s = arrival_s
+        else:
+            t_s = self._sensor_clock.to_host_s(data.timestamp_ms, arrival_s)
+            self.stats.clock_corrections = self._sensor_clock.corrections
+        ranges_m, codes = distances_to_ranges(data.values, info.dmin_mm if info else DMIN_MM)
+        self.stats.scans += 1
+        return LidarScan(
+            t_s=t_s,
+            device_t_ms=data.timestamp_ms,
+            first_step=req.first_step,
+            # A cluster of c steps is reported at its middle.
+            angle_min_rad=(req.first_step + 0.5 * (cluster - 1) - front) * step_rad,
+            angle_increment_rad=cluster * step_rad,
+            ranges_m=ranges_m,
+            codes=codes,
+            scan_period_s=info.scan_period_s if info else 0.025,
+        )
+
+    def _checksum_error(self, err: ChecksumError, echo: bytes) -> None:
+        self.stats.checksum_errors += 1
+        self._log.warning("lidar bad checksum, reply skipped", echo=echo[:32].decode("ascii", "replace"),
+                          error=str(err), count=self.stats.checksum_errors)
+
+    def _protocol_error(self, err: ScipError, echo: bytes) -> None:
+        self.stats.protocol_errors += 1
+        self._log.warning("lidar malformed reply, skipped", echo=echo[:32].decode("ascii", "replace"),
+                          error=str(err), count=self.stats.protocol_errors)

@@ -1,0 +1,628 @@
+"""An asyncio TCP server that answers like a Hokuyo UTM-30LX-EW speaking SCIP 2.0.
+
+Scans come from a :class:`ScanSource` (the simulated LIDAR in the arena, or an analytic room);
+the emulator frames them exactly as the sensor does (hardware.md section 3), on the injected
+clock's 25 ms cadence. Faults can be injected while a client is connected: drop the connection,
+corrupt a sum char, stall, send garbage, truncate a reply.
+
+Fidelity: the emulator models VV, PP, II, BM, QT, RS, TM0/1/2, GD and MD (distances, one echo,
+3-char encoding, cluster, skip and scan count). It does not model ND/NE (multi-echo), ME/GE
+(intensity), MS/GS (2-char), CR/HS/DB/SS and the like: those are answered ``0E`` (undefined).
+Status ``0C`` for excess or malformed parameters of the simple commands is the emulator's own
+choice (the manual groups 0A-0I as command errors). A cluster reports the nearest valid
+distance of its steps (an error code when none is valid). Only one client is served at a time:
+a new connection replaces the old one, as a sensor that has given up on a dead peer would.
+The II ``TIME`` field is the 24-bit counter in 6 hex digits. With :class:`SimScanSource` the
+simulator's ``sim.faults.lidar_disconnect_at_s`` window pulls the cable: the client is dropped and
+connections are refused until the window ends.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+import structlog
+
+from marted.clock import Clock, sleep_until
+from marted.messages import RangeCode
+
+from .codec import (
+    DMIN_MM,
+    FRONT_STEP,
+    STEP_COUNT,
+    STEP_RAD,
+    TIMESTAMP_MODULUS,
+    Command,
+    ScipError,
+    encode_info_lines,
+    encode_reply,
+    encode_scan_data,
+    encode_timestamp_line,
+    encode_values,
+    parse_command,
+)
+
+SCAN_PERIOD_S = 0.025  # 2400 rpm
+MAX_DISTANCE_MM = 60_000  # PP DMAX
+MAX_COMMAND_BYTES = 1024
+
+# The PP reply of a real UTM-30LX-EW, byte for byte (hardware.md section 3).
+PP_REPLY = (b"PP\n00P\nMODL:UTM-30LX-EW;I\nDMIN:23;7\nDMAX:60000;J\nARES:1440;^\nAMIN:0;?\n"
+            b"AMAX:1080;Z\nAFRT:540;0\nSCAN:2400;U\n\n")
+
+_SCIP_CODES = {RangeCode.NO_OBJECT: 1, RangeCode.TOO_NEAR: 2, RangeCode.MEASUREMENT_ERROR: 3,
+               RangeCode.OUT_OF_RANGE_NEAR: 4, RangeCode.OTHER: 5}
+
+
+@runtime_checkable
+class ScanSource(Protocol):
+    """Where the emulator's scans come from.
+
+    ``next_scan`` waits (on the injected clock) until the next scan is measured and returns its
+    time in ms on that clock (the emulator maps it into the 24-bit counter) and 1081 distances
+    in mm, with SCIP error values (1..5, below DMIN) where there is no distance.
+    """
+
+    async def next_scan(self) -> tuple[int, list[int] | npt.NDArray[np.integer]]: ...
+
+
+def _link_down(source: ScanSource, t_s: float) -> bool:
+    """A source may also have ``link_down(t_s) -> bool`` (the simulator's disconnect window):
+    while it is true the emulator drops its client and refuses connections."""
+    check = getattr(source, "link_down", None)
+    return bool(check(t_s)) if callable(check) else False
+
+
+def _next_boundary_s(clock: Clock, period_s: float) -> float:
+    return (math.floor(clock.now_s() / period_s + 1e-9) + 1) * period_s
+
+
+def ranges_to_distances(ranges_m: npt.ArrayLike, codes: npt.ArrayLike) -> npt.NDArray[np.uint32]:
+    """SCIP distances in mm from metres (NaN invalid) and :class:`RangeCode` values.
+
+    A valid range is rounded to whole mm (the sensor's resolution) and kept at or above DMIN so
+    it can never be mistaken for an error code; an invalid one becomes its SCIP error value.
+    """
+    r = np.asarray(ranges_m, dtype=np.float64)
+    c = np.asarray(codes).astype(np.int64)
+    valid = (c == RangeCode.VALID) & np.isfinite(r)
+    mm = np.clip(np.rint(np.where(valid, r, 0.0) * 1000.0), DMIN_MM, MAX_DISTANCE_MM)
+    errors = np.where((c >= 1) & (c <= 5), c, _SCIP_CODES[RangeCode.OTHER])
+    return np.where(valid, mm, errors).astype(np.uint32)
+
+
+class SyntheticScanSource:
+    """Analytic scans of an empty rectangular room from a slowly turning sensor (deterministic).
+
+    For tests and bench work without the simulator: the sensor stands at ``(x_m, y_m)`` inside a
+    ``length_m`` x ``width_m`` rectangle and turns at ``turn_rate_rad_s``, so successive scans
+    differ. Every 101st step carries an error code (cycling 1..5) so error values are exercised.
+    """
+
+    def __init__(self, clock: Clock, *, length_m: float = 7.38, width_m: float = 3.78,
+                 x_m: float = 1.0, y_m: float = 1.5, turn_rate_rad_s: float = 0.2,
+                 period_s: float = SCAN_PERIOD_S) -> None:
+        self._clock = clock
+        self.length_m, self.width_m = length_m, width_m
+        self.x_m, self.y_m = x_m, y_m
+        self.turn_rate_rad_s = turn_rate_rad_s
+        self.period_s = period_s
+
+    def distances_at(self, t_s: float) -> npt.NDArray[np.uint32]:
+        yaw = self.turn_rate_rad_s * t_s
+        a = yaw + (np.arange(STEP_COUNT) - FRONT_STEP) * STEP_RAD
+        dx, dy = np.cos(a), np.sin(a)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(dx > 0, (self.length_m - self.x_m) / dx, np.where(dx < 0, -self.x_m / dx, np.inf))
+            ty = np.where(dy > 0, (self.width_m - self.y_m) / dy, np.where(dy < 0, -self.y_m / dy, np.inf))
+        r = np.minimum(tx, ty)
+        codes = np.zeros(STEP_COUNT, dtype=np.uint8)
+        marked = np.arange(0, STEP_COUNT, 101)
+        codes[marked] = (marked // 101) % 5 + 1
+        return ranges_to_distances(r, codes)
+
+    async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32]]:
+        t_s = _next_boundary_s(self._clock, self.period_s)
+        await sleep_until(self._clock, t_s)
+        return round(t_s * 1000.0), self.distances_at(t_s)
+
+
+@dataclass(frozen=True, slots=True)
+class SimScanRecord:
+    """One scan as simulated and as sent: metres and codes from the model, mm on the wire."""
+
+    t_ms: int
+    ranges_m: npt.NDArray[np.float64]
+    codes: npt.NDArray[np.uint8]
+    distances_mm: npt.NDArray[np.uint32]
+
+
+class SimScanSource:
+    """Scans of the simulated arena: the rig's LIDAR pose at each 25 ms boundary, ray-cast.
+
+    ``rig`` is a :class:`marted.sim.rig.SimRig`; its clock, ``sim.lidar`` settings and LIDAR
+    noise stream are used unless given, so a run is repeatable for a seed. Ranges come from
+    :func:`marted.sim.lidar_model.simulate_scan` over all 1081 steps. ``history`` > 0 keeps that
+    many of the latest scans as :class:`SimScanRecord` (for checks against the wire).
+    """
+
+    def __init__(self, rig: Any, clock: Clock | None = None, lidar_cfg: Any = None, *,
+                 rng: np.random.Generator | None = None, period_s: float = SCAN_PERIOD_S,
+                 history: int = 0) -> None:
+        self._rig = rig
+        self._clock: Clock = clock if clock is not None else rig.clock
+        self._lidar_cfg = lidar_cfg if lidar_cfg is not None else rig.config.sim.lidar
+        self._rng: np.random.Generator = rng if rng is not None else rig.lidar_rng
+        self.period_s = period_s
+        self.history: list[SimScanRecord] = []
+        self._history_max = history
+
+    def link_down(self, t_s: float) -> bool:
+        """Inside the ``sim.faults.lidar_disconnect_at_s`` window of the rig."""
+        fault = getattr(self._rig, "lidar_fault", None)
+        return bool(fault.active(t_s)) if fault is not None else False
+
+    def scan_at(self, t_s: float) -> SimScanRecord:
+        from marted.sim.lidar_model import simulate_scan
+
+        rig = self._rig
+        if hasattr(rig, "sensor_pose_at"):
+            R, p = rig.sensor_pose_at(t_s)  # the pose at the scan's own time, not "now"
+        else:
+            rig.advance_to(t_s)
+            R, p = rig.sensor_pose_now()
+        ranges_m, codes = simulate_scan(rig.world, R, p, self._rng, self._lidar_cfg, 0, STEP_COUNT - 1)
+        return SimScanRecord(round(t_s * 1000.0), np.asarray(ranges_m, dtype=np.float64),
+                             np.asarray(codes, dtype=np.uint8), ranges_to_distances(ranges_m, codes))
+
+    async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32]]:
+        t_s = _next_boundary_s(self._clock, self.period_s)
+        await sleep_until(self._clock, t_s)
+        record = self.scan_at(t_s)
+        if self._history_max:
+            self.history.append(record)
+            del self.history[:-self._history_max]
+        return record.t_ms, record.distances_mm
+
+
+@dataclass(frozen=True, slots=True)
+class SensorIdentity:
+    """What VV and II report."""
+
+    vendor: str = "Hokuyo Automatic Co.,Ltd."
+    product: str = "SOKUIKI Sensor TOP-URG UTM-30LX-EW"
+    firmware: str = "SCIP2.0 emulator"
+    protocol: str = "SCIP 2.0"
+    serial: str = "H0000000"
+
+
+@dataclass
+class EmulatorStats:
+    connections: int = 0
+    commands: int = 0
+    scans_sent: int = 0
+    scans_dropped_stalled: int = 0
+    checksums_corrupted: int = 0
+
+
+def _cluster(values: npt.NDArray[np.uint32], cluster: int) -> npt.NDArray[np.uint32]:
+    if cluster <= 1:
+        return values
+    n = (values.size + cluster - 1) // cluster
+    padded = np.full(n * cluster, np.iinfo(np.uint32).max, dtype=np.uint32)
+    padded[:values.size] = values
+    groups = padded.reshape(n, cluster)
+    masked = np.where(groups >= DMIN_MM, groups, np.iinfo(np.uint32).max)
+    nearest = masked.min(axis=1)
+    return np.where(nearest == np.iinfo(np.uint32).max, groups[:, 0], nearest).astype(np.uint32)
+
+
+class _Session:
+    """One TCP client: reads commands, writes replies, runs the MD stream."""
+
+    def __init__(self, emulator: ScipEmulator, reader: asyncio.StreamReader,
+                 writer: asyncio.StreamWriter) -> None:
+        self.emu = emulator
+        self.reader = reader
+        self.writer = writer
+        self.stream_task: asyncio.Task[None] | None = None
+        self.closed = False
+
+    async def send(self, data: bytes, *, scan: bool = False) -> bool:
+        """Write one reply through the fault injector; False when it was dropped."""
+        emu = self.emu
+        if emu.stalled:
+            if scan:
+                emu.stats.scans_dropped_stalled += 1
+                return False
+            await emu._unstalled.wait()
+        if self.closed:
+            return False
+        if scan and emu._corrupt_next > 0:
+            data = _corrupt_sum(data)
+            emu._corrupt_next -= 1
+            emu.stats.checksums_corrupted += 1
+        if emu._truncate_next:
+            emu._truncate_next = False
+            self.writer.write(data[:len(data) // 2])
+            if emu._truncate_then_drop:
+                self.abort()
+                return False
+            data = b"\n\n"
+        self.writer.write(data)
+        await self.writer.drain()
+        return True
+
+    def abort(self) -> None:
+        self.closed = True
+        self.stop_stream()
+        transport = self.writer.transport
+        transport.abort()
+
+    def stop_stream(self) -> None:
+        if self.stream_task is not None and self.stream_task is not asyncio.current_task():
+            self.stream_task.cancel()
+        self.stream_task = None
+
+    async def run(self) -> None:
+        buf = bytearray()
+        try:
+            while not self.closed:
+                chunk = await self.reader.read(4096)
+                if not chunk:
+                    break
+                buf += chunk
+                while True:
+                    cut = min((i for i in (buf.find(b"\n"), buf.find(b"\r")) if i >= 0), default=-1)
+                    if cut < 0:
+                        break
+                    line = bytes(buf[:cut])
+                    del buf[:cut + 1]
+                    if line:
+                        await self.emu._handle(self, line)
+                if len(buf) > MAX_COMMAND_BYTES:
+                    buf.clear()  # no terminator in sight: not a command
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            self.closed = True
+            self.stop_stream()
+            self.writer.close()
+            with contextlib.suppress(ConnectionError, OSError):
+                await self.writer.wait_closed()
+
+
+def _corrupt_sum(reply: bytes) -> bytes:
+    """Change the sum char of the reply's fourth line (a data line of a scan) to a wrong one."""
+    lines = reply.split(b"\n")
+    k = min(3, len(lines) - 3)
+    line = bytearray(lines[k])
+    line[-1] = ((line[-1] - 0x30 + 1) & 0x3F) + 0x30
+    lines[k] = bytes(line)
+    return b"\n".join(lines)
+
+
+class ScipEmulator:
+    """A UTM-30LX-EW on a TCP port (``port=0``: an ephemeral one, see :attr:`port`)."""
+
+    def __init__(self, source: ScanSource, clock: Clock, *, host: str = "127.0.0.1", port: int = 0,
+                 identity: SensorIdentity | None = None, counter_start_ms: int = 0) -> None:
+        self.source = source
+        self.clock = clock
+        self.host = host
+        self.port = port
+        self.identity = identity or SensorIdentity()
+        # The sensor counter reads counter_start_ms at clock time 0 (tests start it near the wrap).
+        self.counter_start_ms = counter_start_ms % TIMESTAMP_MODULUS
+        self.stats = EmulatorStats()
+        self.laser_on = False
+        self.time_adjust = False
+        self._server: asyncio.Server | None = None
+        self._session: _Session | None = None
+        self._sessions: set[_Session] = set()
+        self._stopping = False
+        self._session_tasks: set[asyncio.Task[Any]] = set()
+        self._measure_lock = asyncio.Lock()
+        self._unstalled = asyncio.Event()
+        self._unstalled.set()
+        self._stall_handle: asyncio.TimerHandle | None = None
+        self._corrupt_next = 0
+        self._truncate_next = False
+        self._truncate_then_drop = False
+        self._log = structlog.get_logger("marted.drivers.hokuyo.emulator")
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    async def start(self) -> tuple[str, int]:
+        self._server = await asyncio.start_server(self._on_connect, self.host, self.port)
+        sock = self._server.sockets[0].getsockname()
+        self.host, self.port = str(sock[0]), int(sock[1])
+        self._log.info("lidar emulator listening", host=self.host, port=self.port)
+        return self.host, self.port
+
+    async def stop(self) -> None:
+        self._stopping = True
+        if self._server is not None:
+            self._server.close()
+        if self._stall_handle is not None:
+            self._stall_handle.cancel()
+        self._unstalled.set()
+        # Aborting the transports ends every session's read loop by itself; cancelling is the
+        # last resort for one stuck elsewhere.
+        for session in list(self._sessions):
+            session.abort()
+        tasks = list(self._session_tasks)
+        if tasks:
+            _, stuck = await asyncio.wait(tasks, timeout=1.0)
+            for task in stuck:
+                task.cancel()
+            if stuck:
+                await asyncio.wait(stuck)
+        if self._server is not None:
+            await self._server.wait_closed()
+            self._server = None
+        self._stopping = False
+
+    async def __aenter__(self) -> ScipEmulator:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    @property
+    def streaming(self) -> bool:
+        s = self._session
+        return s is not None and s.stream_task is not None and not s.stream_task.done()
+
+    @property
+    def connected(self) -> bool:
+        return self._session is not None and not self._session.closed
+
+    def counter_ms(self, t_ms: int) -> int:
+        return (t_ms + self.counter_start_ms) % TIMESTAMP_MODULUS
+
+    # -- fault injection --------------------------------------------------------------------
+
+    def drop_connection(self) -> None:
+        """Close the client's connection now (a cable pulled or the sensor rebooting)."""
+        if self._session is not None:
+            self._session.abort()
+
+    def corrupt_checksums(self, scans: int = 1) -> None:
+        """Give the next ``scans`` scan replies one wrong sum char each."""
+        self._corrupt_next += scans
+
+    def stall(self, duration_s: float | None = None) -> None:
+        """Stop answering and streaming (for ``duration_s``, or until :meth:`resume`)."""
+        self._unstalled.clear()
+        if self._stall_handle is not None:
+            self._stall_handle.cancel()
+            self._stall_handle = None
+        if duration_s is not None:
+            self._stall_handle = asyncio.get_running_loop().call_later(duration_s, self.resume)
+
+    def resume(self) -> None:
+        self._unstalled.set()
+        self._stall_handle = None
+
+    @property
+    def stalled(self) -> bool:
+        return not self._unstalled.is_set()
+
+    def send_garbage(self, data: bytes = b"\x00\xff#GARBAGE~\x7f\x13") -> None:
+        """Write bytes that are no reply between two replies."""
+        if self._session is not None and not self._session.closed:
+            self._session.writer.write(data)
+
+    def truncate_next_reply(self, then_drop: bool = False) -> None:
+        """Send only the first half of the next reply, then a blank line (or drop the link)."""
+        self._truncate_next = True
+        self._truncate_then_drop = then_drop
+
+    # -- protocol ---------------------------------------------------------------------------
+
+    async def _on_connect(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        if task is not None:
+            self._session_tasks.add(task)
+        if self._session is not None:
+            self._session.abort()
+        if _link_down(self.source, self.clock.now_s()):
+            writer.transport.abort()  # the simulated cable is pulled
+            if task is not None:
+                self._session_tasks.discard(task)
+            return
+        session = _Session(self, reader, writer)
+        self._session = session
+        self._sessions.add(session)
+        self.stats.connections += 1
+        try:
+            await session.run()
+        except asyncio.CancelledError:
+            # Cancelled by stop(): end quietly (asyncio's server callback would log it as an error).
+            if not self._stopping:
+                raise
+        finally:
+            self._sessions.discard(session)
+            if self._session is session:
+                self._session = None
+            if task is not None:
+                self._session_tasks.discard(task)
+
+    async def _measure(self) -> tuple[int, npt.NDArray[np.uint32]]:
+        # One rotating head: consumers (an MD stream and a GD) take successive scans.
+        async with self._measure_lock:
+            t_ms, values = await self.source.next_scan()
+        v = np.asarray(values)
+        if v.shape != (STEP_COUNT,):
+            raise ValueError(f"scan source returned shape {v.shape}, expected ({STEP_COUNT},)")
+        return self.counter_ms(int(t_ms)), v.astype(np.uint32)
+
+    def _now_counter_ms(self) -> int:
+        return self.counter_ms(math.floor(self.clock.now_s() * 1000.0))
+
+    async def _handle(self, session: _Session, line: bytes) -> None:
+        self.stats.commands += 1
+        echo = line
+        try:
+            cmd = parse_command(line)
+        except ScipError:
+            await session.send(encode_reply(echo, "0E"))
+            return
+        handler = {
+            "VV": self._vv, "PP": self._pp, "II": self._ii, "BM": self._bm, "QT": self._qt,
+            "RS": self._rs, "TM": self._tm, "GD": self._gd, "MD": self._md,
+        }.get(cmd.code)
+        if handler is None:
+            await session.send(encode_reply(echo, "0E"))
+            return
+        await handler(session, cmd, echo)
+
+    async def _simple(self, session: _Session, cmd: Command, echo: bytes, data: bytes = b"",
+                      status: str = "00") -> None:
+        if cmd.params:
+            await session.send(encode_reply(echo, "0C"))
+            return
+        await session.send(encode_reply(echo, status, data if status == "00" else b""))
+
+    async def _vv(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        i = self.identity
+        await self._simple(session, cmd, echo, encode_info_lines([
+            ("VEND", i.vendor), ("PROD", i.product), ("FIRM", i.firmware), ("PROT", i.protocol),
+            ("SERI", i.serial)]))
+
+    async def _pp(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        # encode_reply(b"PP", "00", data) is PP_REPLY itself; a tag only changes the echo.
+        await self._simple(session, cmd, echo, PP_REPLY[len(b"PP\n00P\n"):-1])
+
+    async def _ii(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        await self._simple(session, cmd, echo, encode_info_lines([
+            ("MODL", "UTM-30LX-EW"), ("LASR", "ON" if self.laser_on else "OFF"),
+            ("SCSP", "2400[rpm]"), ("MESM", "Measuring by Normal Mode"),
+            ("SBPS", "Ethernet 100[Mbps]"), ("TIME", f"{self._now_counter_ms():06X}"),
+            ("STAT", "Sensor works well.")]))
+
+    async def _bm(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        status = "02" if self.laser_on else "00"
+        if not cmd.params:
+            self.laser_on = True
+        await self._simple(session, cmd, echo, status=status)
+
+    async def _qt(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        if not cmd.params:
+            session.stop_stream()
+            self.laser_on = False
+        await self._simple(session, cmd, echo)
+
+    async def _rs(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        if not cmd.params:
+            session.stop_stream()
+            self.laser_on = False
+            self.time_adjust = False
+        await self._simple(session, cmd, echo)
+
+    async def _tm(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        # TM status codes: 01 bad control code, 02 already in adjust mode, 03 already out of it,
+        # 04 time read outside adjust mode.
+        data = b""
+        if cmd.params == "0":
+            status = "02" if self.time_adjust else "00"
+            self.time_adjust = True
+        elif cmd.params == "1":
+            status = "00" if self.time_adjust else "04"
+            data = encode_timestamp_line(self._now_counter_ms()) if self.time_adjust else b""
+        elif cmd.params == "2":
+            status = "00" if self.time_adjust else "03"
+            self.time_adjust = False
+        else:
+            status = "01"
+        await session.send(encode_reply(echo, status, data))
+
+    @staticmethod
+    def _scan_params(params: str, stream: bool) -> tuple[str, tuple[int, ...]]:
+        """Status and (first, last, cluster[, skip, scans]) of GD/MD parameters."""
+        fields = [(0, 4, "01"), (4, 8, "02"), (8, 10, "03")]
+        if stream:
+            fields += [(10, 11, "06"), (11, 13, "07")]
+        values: list[int] = []
+        for a, b, status in fields:
+            text = params[a:b]
+            if len(text) != b - a or not text.isdigit() or not text.isascii():
+                return status, ()
+            values.append(int(text))
+        if len(params) > fields[-1][1]:
+            return "0C", ()
+        first, last = values[0], values[1]
+        if first > STEP_COUNT - 1:
+            return "01", ()
+        if last > STEP_COUNT - 1:
+            return "04", ()
+        if last < first:
+            return "05", ()
+        return "00", tuple(values)
+
+    def _scan_payload(self, values: npt.NDArray[np.uint32], first: int, last: int, cluster: int) -> bytes:
+        return encode_values(_cluster(values[first:last + 1], cluster), 3)
+
+    async def _gd(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        status, p = self._scan_params(cmd.params, stream=False)
+        if status == "00" and not self.laser_on:
+            status = "10"
+        if status != "00":
+            await session.send(encode_reply(echo, status))
+            return
+        counter, values = await self._measure()
+        payload = self._scan_payload(values, p[0], p[1], p[2])
+        if await session.send(encode_reply(echo, "00", encode_scan_data(counter, payload)), scan=True):
+            self.stats.scans_sent += 1
+
+    async def _md(self, session: _Session, cmd: Command, echo: bytes) -> None:
+        status, p = self._scan_params(cmd.params, stream=True)
+        if status != "00":
+            await session.send(encode_reply(echo, status))
+            return
+        session.stop_stream()
+        self.laser_on = True  # MD switches the laser on by itself
+        await session.send(encode_reply(echo, "00"))
+        task = asyncio.create_task(self._stream(session, cmd, p), name="scip-emulator-md")
+        session.stream_task = task
+        self._session_tasks.add(task)
+        task.add_done_callback(self._session_tasks.discard)
+
+    async def _stream(self, session: _Session, cmd: Command, p: Sequence[int]) -> None:
+        first, last, cluster, skip, scans = p
+        remaining = scans
+        n = 0
+        try:
+            while not session.closed:
+                counter, values = await self._measure()
+                if _link_down(self.source, self.clock.now_s()):
+                    session.abort()
+                    break
+                n += 1
+                if skip and (n - 1) % (skip + 1):
+                    continue  # skip S scans between two sent ones
+                if scans:
+                    remaining -= 1
+                params = cmd.params[:11] + f"{remaining:02d}"
+                echo = Command(cmd.code, params, cmd.tag).text.encode("ascii")
+                payload = self._scan_payload(values, first, last, cluster)
+                if await session.send(encode_reply(echo, "99", encode_scan_data(counter, payload)), scan=True):
+                    self.stats.scans_sent += 1
+                if scans and remaining == 0:
+                    break
+        except (ConnectionError, OSError) as err:
+            self._log.info("lidar emulator stream ended", reason=str(err))
+        except ValueError as err:  # a scan source that breaks its contract
+            self._log.error("lidar emulator scan source failed", error=str(err))
+        finally:
+            if session.stream_task is asyncio.current_task():
+                session.stream_task = None
