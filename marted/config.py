@@ -205,6 +205,7 @@ class AttitudeConfig(Section):
     calibration_path: str = "calibration.json"  # relative to paths.state_dir
     # Fused mode: quiet samples must last this long before bias tracking trusts stillness.
     still_min_s: Pos = 0.5
+    still_rate_mean_dps: Pos = 0.1  # and the body rate averaged over 0.25 s stays below this
     # Sensor model the fused filter weighs with (Phidgets 1044 datasheet, hardware.md s.4).
     gyro_noise_dps: Pos = 0.095  # white-noise sigma of one sample
     gyro_bias_walk_dps: Pos = 0.0042  # bias random walk reached in 1 s
@@ -214,8 +215,8 @@ class AttitudeConfig(Section):
     # while driving (linear accelerations over rough ground); innovations beyond the gate
     # (in sigmas) are treated as acceleration and down-weighted.
     still_accel_sigma_g: Pos = 0.002
-    drive_accel_sigma_g: Pos = 0.01
-    drive_accel_corr_s: Pos = 1.0  # how long driving accelerations last (their correlation time)
+    drive_accel_sigma_g: Pos = 0.001
+    drive_accel_corr_s: Pos = 0.1  # how long driving accelerations last (their correlation time)
     accel_gate: Annotated[float, Field(ge=1.0, le=10.0)] = 3.0
 
 
@@ -244,6 +245,8 @@ class LocalizationConfig(Section):
     coarse_tolerance_m: Pos = 0.15  # inlier gate for unrefined candidates
     inlier_tolerance_m: Pos = 0.05  # final inlier gate (5 sigma of the range noise)
     min_axis_points: Annotated[int, Field(ge=3)] = 10  # inliers needed on x walls and on y walls
+    # ... spread over at least this much of one wall on each axis (longer than a pillar face).
+    min_wall_span_m: Pos = 0.5
     # Candidates scoring at least this fraction of the best are equally viable (symmetry).
     viable_score_ratio: Annotated[float, Field(gt=0, le=1)] = 0.85
     start_zone_margin_m: NonNeg = 0.25
@@ -252,8 +255,10 @@ class LocalizationConfig(Section):
     fix_sigma_floor_m: NonNeg = 0.003
     fix_sigma_floor_deg: NonNeg = 0.05
     # Pose tracker between fixes.
-    odometry_sigma_per_m: NonNeg = 0.05  # along-track error per metre of wheel travel
-    lateral_sigma_per_m: NonNeg = 0.02  # skid-steer side slip per metre
+    # Along-track and side-slip error grow as a random walk over the distance travelled:
+    # sigma = value * sqrt(distance_m) (0.05: 5 cm after 1 m, 9 cm after 3 m).
+    odometry_sigma_m_sqrt_m: NonNeg = 0.05
+    lateral_sigma_m_sqrt_m: NonNeg = 0.03
     wheel_yaw_sigma_frac: NonNeg = 0.3  # skid-steer wheel yaw is poor: fraction of the turn
     ahrs_yaw_sigma_deg: Pos = 0.5
     ahrs_offset_walk_deg_sqrt_s: NonNeg = 0.02  # AHRS heading drift against the arena
@@ -285,6 +290,10 @@ class PerceptionConfig(Section):
     flat_cell_spread_m: Pos = 0.04
     # Ground must lie within this of z = 0 (arena frame, or the CLI cloud convention).
     ground_tolerance_m: Pos = 0.25
+    # Hidden ground (grid UNKNOWN): a gap of ground returns at least this long along the line of
+    # sight, within this range of the sensor (see marted.perception.detect).
+    shadow_min_gap_m: Pos = 0.2
+    shadow_max_range_m: Pos = 3.2
 
 
 class PlanningConfig(Section):

@@ -1,0 +1,240 @@
+"""The simulated devices behind the four seams of :mod:`marted.hal`: SimImu, SimGimbal, SimLidar, SimDrive.
+
+Each takes ``(config, clock, rig)`` like every backend and implements its protocol exactly; the
+daemon cannot tell them from the hardware. They share one :class:`~marted.sim.rig.SimRig` (one
+world, one rover). Timing comes from the injected clock: a reader sleeps (``asyncio.sleep``) to
+the next sample or scan time, so on :class:`marted.clock.VirtualTimeLoop` a 10-minute mission
+runs in seconds and on a real loop it runs in real time.
+
+* **SimImu**: a sample every ``imu.data_interval_ms`` (16 ms) with device timestamps, none
+  dropped (a late reader gets the backlog in order). ``zero_gyro`` takes
+  ``sim.imu.zero_duration_ms`` and leaves the residual bias of the model.
+* **SimGimbal**: the servo slew model (:mod:`marted.sim.servo_model`); ``state()`` is the modelled
+  angle now, as for the real servos, which report no position.
+* **SimLidar**: a scan every 25 ms on the grid ``k * 25 ms``, cast from the sensor pose at its
+  timestamp (rover pose, mount, gimbal angles), with the gimbal angles filled in and a 24-bit
+  millisecond device timestamp latched at step 0. A reader that falls behind gets the newest
+  scan due (a live stream has no backlog of the past here); skipped scans are counted.
+* **SimDrive**: commands to the motor-controller model, odometry back; deadman after
+  ``sim.drive.deadman_ms``.
+
+Faults (``sim.faults``): IMU detach -> ``read()`` raises DeviceDetached (samples queued before it
+are delivered first), re-attach restarts the device; LIDAR disconnect -> ``scan()`` raises
+DeviceDetached, then DeviceTimeout after ``lidar.silence_timeout_ms`` while it lasts, then scans
+resume; CAN silence -> commands are lost (the deadman stops the wheels) and ``odometry()`` stays
+at the last frame received.
+
+Fidelity: no USB, Ethernet or CAN framing (the real transports have their own emulators in
+``marted.drivers``); no transfer latency; faults are clean on/off windows (no partial frames,
+no flapping).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+from marted.clock import Clock, sleep_until
+from marted.config import Config
+from marted.hal import DeviceDetached, DeviceError, DeviceTimeout
+from marted.messages import DriveCommand, GimbalState, ImuSample, LidarScan, WheelOdometry
+from marted.sim.rig import SimRig
+
+_SCAN_PERIOD_S = 0.025
+_STEP_RAD = 2.0 * math.pi / 1440.0
+_FRONT_STEP = 540
+
+
+def _rig(config: Config, clock: Clock, rig: SimRig | None) -> SimRig:
+    return rig if rig is not None else SimRig.from_config(config, clock)
+
+
+class SimImu:
+    """The simulated Phidgets 1044 (see the module docstring)."""
+
+    def __init__(self, config: Config, clock: Clock, rig: SimRig | None = None) -> None:
+        self.rig = _rig(config, clock, rig)
+        self.clock = clock
+        self.data_interval_ms = config.imu.data_interval_ms
+        self._stale_s = config.imu.stale_after_ms * 1e-3
+        self._zero_s = config.sim.imu.zero_duration_ms * 1e-3
+        self._started = False
+        self._detach_reported = False
+
+    async def start(self) -> None:
+        self.rig.imu_start(self.clock.now_s())
+        self._started = True
+
+    async def stop(self) -> None:
+        self._started = False
+        self.rig.imu_stop()
+
+    async def read(self) -> ImuSample:
+        if not self._started:
+            raise DeviceError("sim imu", "read() before start()")
+        rig = self.rig
+        while True:
+            if not self._started:
+                raise DeviceError("sim imu", "stopped while reading")
+            now = self.clock.now_s()
+            rig.advance_to(now)
+            sample = rig.imu_pop()
+            if sample is not None:
+                return sample
+            if rig.imu_fault.active(now):
+                if not self._detach_reported:
+                    self._detach_reported = True
+                    raise DeviceDetached("sim imu", f"detached at {rig.imu_fault.start_s:.3f} s")
+                # Already reported: wait a while (or until re-attached) instead of failing in a tight loop.
+                await sleep_until(self.clock, min(now + self._stale_s, rig.imu_fault.end_s))
+                if rig.imu_fault.active(self.clock.now_s()):
+                    raise DeviceDetached("sim imu", "still detached")
+                continue
+            self._detach_reported = False
+            await sleep_until(self.clock, rig.imu_next_t_s())
+
+    async def zero_gyro(self) -> None:
+        if not self._started:
+            raise DeviceError("sim imu", "zero_gyro() before start()")
+        await asyncio.sleep(self._zero_s)
+        now = self.clock.now_s()
+        self.rig.advance_to(now)
+        if self.rig.imu_fault.active(now):
+            raise DeviceDetached("sim imu", "detached while zeroing")
+        self.rig.imu_model.zero_gyro()
+
+
+class SimGimbal:
+    """The two simulated mount servos."""
+
+    def __init__(self, config: Config, clock: Clock, rig: SimRig | None = None) -> None:
+        self.rig = _rig(config, clock, rig)
+        self.clock = clock
+        self._engaged = False
+
+    async def start(self) -> None:
+        self._engaged = True
+
+    async def stop(self) -> None:
+        self._engaged = False
+
+    async def set_target(self, roll_rad: float, pitch_rad: float) -> None:
+        if not self._engaged:
+            raise DeviceError("sim gimbal", "set_target() before start()")
+        # ValueError for NaN/inf: the servos keep their previous targets.
+        self.rig.servos.command(self.clock.now_s(), roll_rad, pitch_rad)
+
+    def state(self) -> GimbalState:
+        return self.rig.servos.state(self.clock.now_s())
+
+    async def park(self) -> None:
+        """Level both axes and wait until they are there."""
+        await self.set_target(0.0, 0.0)
+        await sleep_until(self.clock, self.rig.servos.arrival_s())
+
+
+class SimLidar:
+    """The simulated UTM-30LX-EW streaming scans."""
+
+    def __init__(self, config: Config, clock: Clock, rig: SimRig | None = None) -> None:
+        self.rig = _rig(config, clock, rig)
+        self.clock = clock
+        self.first_step = config.lidar.first_step
+        self.last_step = config.lidar.last_step
+        self._lidar_cfg = config.sim.lidar
+        self._silence_s = config.lidar.silence_timeout_ms * 1e-3
+        self._started = False
+        self._next_k = 0
+        self._detach_reported = False
+        self.scans = 0
+        self.skipped = 0
+
+    async def start(self) -> None:
+        self._started = True
+        self._next_k = max(self._next_k, math.ceil(self.clock.now_s() / _SCAN_PERIOD_S - 1e-6))
+
+    async def stop(self) -> None:
+        self._started = False
+
+    async def scan(self) -> LidarScan:
+        from marted.sim.lidar_model import simulate_scan
+
+        if not self._started:
+            raise DeviceError("sim lidar", "scan() before start()")
+        rig = self.rig
+        fault = rig.lidar_fault
+        while True:
+            if not self._started:
+                raise DeviceError("sim lidar", "stopped while waiting for a scan")
+            now = self.clock.now_s()
+            if fault.active(now):
+                if not self._detach_reported:
+                    self._detach_reported = True
+                    raise DeviceDetached("sim lidar", f"connection lost at {fault.start_s:.3f} s")
+                await sleep_until(self.clock, min(now + self._silence_s, fault.end_s))
+                if fault.active(self.clock.now_s()):
+                    raise DeviceTimeout("sim lidar", f"no data for {self._silence_s * 1000:.0f} ms")
+                continue
+            self._detach_reported = False
+            k = max(self._next_k, math.ceil(now / _SCAN_PERIOD_S - 1e-6))
+            t_k = k * _SCAN_PERIOD_S
+            if self.clock.now_s() < t_k:
+                await sleep_until(self.clock, t_k)
+                if fault.active(self.clock.now_s()):
+                    continue
+            if self.scans:
+                self.skipped += k - self._next_k
+            self._next_k = k + 1
+            break
+        R, p = rig.sensor_pose_at(t_k)
+        g_roll, g_pitch = rig.servos.angles_at(t_k)
+        ranges, codes = simulate_scan(rig.world, R, p, rig.lidar_rng, self._lidar_cfg, self.first_step,
+                                      self.last_step)
+        self.scans += 1
+        device_t_ms = (round(t_k * 1000.0) + rig.lidar_clock_offset_ms) & 0xFFFFFF
+        return LidarScan(
+            t_s=t_k,
+            device_t_ms=device_t_ms,
+            first_step=self.first_step,
+            angle_min_rad=(self.first_step - _FRONT_STEP) * _STEP_RAD,
+            angle_increment_rad=_STEP_RAD,
+            ranges_m=ranges,
+            codes=codes,
+            scan_period_s=_SCAN_PERIOD_S,
+            gimbal_roll_rad=g_roll,
+            gimbal_pitch_rad=g_pitch,
+        )
+
+
+class SimDrive:
+    """The simulated motor controllers on the (simulated) CAN bus."""
+
+    def __init__(self, config: Config, clock: Clock, rig: SimRig | None = None) -> None:
+        self.rig = _rig(config, clock, rig)
+        self.clock = clock
+        self._started = False
+        self.lost_commands = 0
+
+    async def start(self) -> None:
+        self._started = True
+
+    async def stop(self) -> None:
+        # Stopping the link: the controllers' deadman brings the wheels to rest.
+        self._started = False
+
+    async def send(self, command: DriveCommand) -> None:
+        if not self._started:
+            raise DeviceError("sim drive", "send() before start()")
+        now = self.clock.now_s()
+        if self.rig.can_fault.active(now):
+            self.lost_commands += 1
+            return
+        # ValueError for NaN/inf, after the controllers have been told to stop.
+        self.rig.command_drive(now, command.left_m_s, command.right_m_s)
+
+    def odometry(self) -> WheelOdometry:
+        now = self.clock.now_s()
+        if self.rig.can_fault.active(now):
+            # Nothing arrives while the bus is silent: the newest frame is the one sent before it.
+            return self.rig.odometry_before_silence()
+        return self.rig.odometry(now)
