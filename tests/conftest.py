@@ -38,14 +38,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(skip)
 
 
-# Threads that libraries start once per process and keep (not a leak of the test's making).
-_PERSISTENT_THREAD_PREFIXES = ("asyncio_", "ThreadPoolExecutor", "Dummy-", "pydevd", "Thread-")
-_LIBRARY_THREADS = ("PhidgetThread", "Numba", "tbb")
+# Threads that outlive a test by design: the event loop's default-executor workers (named
+# asyncio_N, shut down with their loop) and threads libraries start once per process.
+_PERSISTENT_THREAD_PREFIXES = ("asyncio_", "PhidgetThread", "Numba", "tbb")
 
 
 def _own_threads() -> set[threading.Thread]:
     return {t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive()
-            and not t.name.startswith(_LIBRARY_THREADS) and not t.daemon}
+            and not t.name.startswith(_PERSISTENT_THREAD_PREFIXES) and not t.daemon}
 
 
 @pytest.fixture(autouse=True)

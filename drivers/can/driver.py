@@ -1,0 +1,430 @@
+"""The drive over CAN: :class:`CanDrive` implements :class:`marted.hal.Drive` with python-can.
+
+The daemon hands in wheel speeds with :meth:`CanDrive.send`; a periodic task (period
+``tasks.drive_period_ms``) puts the latest one on the bus with a fresh rolling counter and CRC,
+and a reader task decodes odometry, speeds, status and heartbeats. The drive stops (zero speed,
+enable off) whenever it cannot vouch for the wheels:
+
+* the daemon stopped updating the command (driver deadman, ``can.command_timeout_ms``);
+* the controller went silent (no odometry for ``can.odometry_timeout_ms``);
+* a bus error (error frame, failed send, dead reader): stopped for ``can.fault_hold_ms`` and until
+  the controller is heard again; a dead reader is reopened with exponential backoff;
+* the controller reports a hard fault (overcurrent, overtemperature, undervoltage, encoder).
+
+Every reason is listed in :attr:`WheelOdometry.faults` and logged when it starts and ends. The
+controller runs its own 250 ms deadman as well, so wheels stop even if this process dies.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import threading
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import can
+
+from marted.clock import sleep_until
+from marted.hal import DeviceNotFound
+from marted.messages import DriveCommand, WheelOdometry
+
+from ..blocking import run_blocking
+from .codec import (
+    CONTROLLER_STATUS_ID,
+    DRIVE_COMMAND_ID,
+    HEARTBEAT_BASE_ID,
+    SEVERE_BUS_CONDITIONS,
+    WHEEL_ODOMETRY_ID,
+    WHEEL_SPEED_ID,
+    CodecError,
+    ControllerState,
+    ControllerStatusFrame,
+    CounterCheck,
+    DriveCodec,
+    HeartbeatFrame,
+    NmtState,
+    WheelOdometryFrame,
+    WheelSpeedFrame,
+    decode_error_frame,
+    wrap_delta,
+)
+
+if TYPE_CHECKING:
+    from marted.clock import Clock
+    from marted.config import CanConfig, Config
+
+log = logging.getLogger(__name__)
+
+# Controller faults after which the driver holds the wheels; the others only inform.
+HARD_CONTROLLER_FAULTS = frozenset(
+    {"overcurrent_left", "overcurrent_right", "overtemperature", "undervoltage", "encoder_left",
+     "encoder_right"}
+)
+_SEND_TIMEOUT_S = 0.01
+_READER_POLL_S = 0.05
+
+_HINTS = {
+    "socketcan": "bring the interface up outside the daemon (systemd-networkd [CAN] BitRate=, or "
+                 "`ip link set {channel} up type can bitrate {bitrate}`) and check can.channel",
+    "slcan": "plug in the USB-CAN adapter and set can.channel to its serial port (e.g. /dev/ttyACM0) "
+             "or a socket://host:port URL",
+    "virtual": "check can.channel",
+    "udp_multicast": "check can.channel (a multicast group such as 239.74.163.2) and can.udp_port",
+}
+
+
+def open_bus(cfg: CanConfig) -> can.BusABC:
+    """Open the python-can bus named by the ``[can]`` config; vendor errors become DeviceNotFound."""
+    kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel}
+    if cfg.interface == "slcan":
+        kwargs.update(bitrate=cfg.bitrate, sleep_after_open=cfg.slcan_sleep_after_open_s)
+    elif cfg.interface == "udp_multicast":
+        kwargs.update(port=cfg.udp_port)
+    hint = _HINTS[cfg.interface].format(channel=cfg.channel, bitrate=cfg.bitrate)
+    try:
+        return can.Bus(**kwargs)
+    except can.CanInterfaceNotImplementedError as err:
+        raise DeviceNotFound("can", f"interface {cfg.interface!r} is not available here ({err}); {hint}") from err
+    except (can.CanError, OSError, ValueError) as err:
+        raise DeviceNotFound("can", f"cannot open {cfg.interface} bus {cfg.channel!r} ({err}); {hint}") from err
+
+
+class BusPort:
+    """One open bus, a reader thread and the asyncio queue it fills.
+
+    The reader hands each frame to the loop with ``call_soon_threadsafe``. A failing ``recv``
+    (serial cable pulled, socket closed) is queued as the exception and ends the reader, so the
+    owner sees it exactly once and can reopen. (python-can's Notifier is not used: on buses with
+    a file descriptor it reads inside the loop and its errors never reach the listeners.)
+    """
+
+    def __init__(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop) -> None:
+        self.bus = bus
+        self.queue: asyncio.Queue[can.Message | BaseException] = asyncio.Queue()
+        self._loop = loop
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._read, name=f"can-reader {bus.channel_info}", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                msg = self.bus.recv(_READER_POLL_S)
+            except Exception as err:  # any backend error ends this reader; the owner reopens
+                if not self._stopping.is_set():
+                    self._put(err)
+                return
+            if msg is not None:
+                self._put(msg)
+
+    def _put(self, item: can.Message | BaseException) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop closed under us: nobody is listening
+            self._loop.call_soon_threadsafe(self.queue.put_nowait, item)
+
+    def stop_reading(self) -> None:
+        self._stopping.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+
+    def close(self) -> None:
+        """Stop the reader (at most one poll period, 50 ms) and shut the bus down."""
+        self.stop_reading()
+        with contextlib.suppress(can.CanError, OSError):
+            self.bus.shutdown()
+
+
+async def open_bus_async(cfg: CanConfig) -> can.BusABC:
+    """:func:`open_bus` in a thread (a serial open can block); a bus opened after cancellation is closed."""
+    return await run_blocking(lambda: open_bus(cfg), "can-open", on_abandon=lambda bus: bus.shutdown())
+
+
+@dataclass(frozen=True, slots=True)
+class DriveStats:
+    frames_sent: int
+    sends_failed: int
+    frames_bad: int
+    frames_lost: int
+    frames_repeated: int
+    tx_overruns: int
+    reopens: int
+
+
+class CanDrive:
+    """Skid-steer drive over CAN (see the module docstring for when the wheels are stopped)."""
+
+    def __init__(self, config: Config, clock: Clock, rig: Any = None) -> None:
+        self._cfg = config.can
+        self._clock = clock
+        self._period_s = config.tasks.drive_period_ms / 1000.0
+        self._codec = DriveCodec.from_file(self._cfg.dbc_path)
+        self._port: BusPort | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._command: DriveCommand | None = None
+        self._command_at_s = -math.inf
+        self._counter = 0
+        # Odometry unwrap: last wire values and the continuous totals built from them.
+        self._wire_travel: tuple[float, float] | None = None
+        self._left_m = 0.0
+        self._right_m = 0.0
+        self._left_m_s = 0.0
+        self._right_m_s = 0.0
+        self._odometry_at_s = -math.inf
+        self._checks = {name: CounterCheck() for name in ("odometry", "speed", "status")}
+        self._controller_faults: tuple[str, ...] = ()
+        self._controller_state = ControllerState.INIT
+        self._controller_heard_s = -math.inf
+        self._bus_faults: dict[str, float] = {}
+        self._reader_dead = False
+        self._active_faults: tuple[str, ...] = ()
+        self._frames_sent = 0
+        self._sends_failed = 0
+        self._frames_bad = 0
+        self._tx_overruns = 0
+        self._reopens = 0
+        self._last_sent: tuple[float, float, bool] = (0.0, 0.0, False)
+
+    # --- the Drive protocol -----------------------------------------------------------------
+
+    async def start(self) -> None:
+        if self._tasks:
+            return
+        loop = asyncio.get_running_loop()
+        bus = await open_bus_async(self._cfg)
+        self._port = BusPort(bus, loop)
+        self._reader_dead = False
+        self._tasks = [
+            asyncio.create_task(self._rx_loop(), name="can-drive-rx"),
+            asyncio.create_task(self._tx_loop(), name="can-drive-tx"),
+        ]
+        self._send_heartbeat(NmtState.BOOTUP)
+        log.info("can drive started on %s %s", self._cfg.interface, self._cfg.channel)
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks = []
+        if self._port is not None:
+            # Last words: a stop command and a STOPPED heartbeat (best effort on a failing bus).
+            self._send_command(0.0, 0.0, enable=False)
+            self._send_heartbeat(NmtState.STOPPED)
+            self._port.close()
+            self._port = None
+
+    async def send(self, command: DriveCommand) -> None:
+        for name in ("left_m_s", "right_m_s"):
+            value = getattr(command, name)
+            if not math.isfinite(value):
+                # Refused; the previous command keeps ageing, so the deadman stops the wheels.
+                raise ValueError(f"drive command {name} must be finite (got {value!r})")
+        self._command = command
+        self._command_at_s = self._clock.now_s()
+
+    def odometry(self) -> WheelOdometry:
+        """Travel since :meth:`start` (unwrapped, continuous across controller reboots), the latest
+        speeds, and every current fault. ``t_s`` is when the last odometry frame arrived; it is
+        ``-inf`` (and ``odometry_stale`` is listed) until the controller has been heard."""
+        return WheelOdometry(
+            t_s=self._odometry_at_s,
+            left_m=self._left_m,
+            right_m=self._right_m,
+            left_m_s=self._left_m_s,
+            right_m_s=self._right_m_s,
+            faults=self.faults(),
+        )
+
+    # --- state for the daemon and tests --------------------------------------------------------
+
+    def faults(self) -> tuple[str, ...]:
+        """Every current reason the drive is stopped or degraded (sorted names)."""
+        now = self._clock.now_s()
+        names: set[str] = set()
+        if now - self._command_at_s > self._cfg.command_timeout_ms / 1000.0:
+            names.add("command_stale")
+        if now - self._odometry_at_s > self._cfg.odometry_timeout_ms / 1000.0:
+            names.add("odometry_stale")
+        hold_s = self._cfg.fault_hold_ms / 1000.0
+        for name, at_s in list(self._bus_faults.items()):
+            if now - at_s >= hold_s and self._controller_heard_s > at_s:
+                del self._bus_faults[name]
+            else:
+                names.add(f"bus:{name}")
+        if self._reader_dead:
+            names.add("bus:reader_failed")
+        names.update(f"controller:{f}" for f in self._controller_faults)
+        if self._controller_state == ControllerState.FAULT:
+            names.add("controller:fault_state")
+        return tuple(sorted(names))
+
+    def stats(self) -> DriveStats:
+        c = self._checks.values()
+        return DriveStats(self._frames_sent, self._sends_failed, self._frames_bad,
+                          sum(x.lost for x in c), sum(x.repeated for x in c), self._tx_overruns, self._reopens)
+
+    @property
+    def last_sent(self) -> tuple[float, float, bool]:
+        """The (left_m_s, right_m_s, enable) last put on the bus."""
+        return self._last_sent
+
+    # --- internals -----------------------------------------------------------------------------
+
+    def _must_stop(self, faults: tuple[str, ...]) -> bool:
+        return any(
+            f in ("command_stale", "odometry_stale", "controller:fault_state") or f.startswith("bus:")
+            or f.removeprefix("controller:") in HARD_CONTROLLER_FAULTS
+            for f in faults
+        )
+
+    def _log_transitions(self, faults: tuple[str, ...]) -> None:
+        before, after = set(self._active_faults), set(faults)
+        for name in sorted(after - before):
+            log.warning("drive fault: %s (wheels held)" if self._must_stop((name,)) else "drive fault: %s",
+                        name)
+        for name in sorted(before - after):
+            log.info("drive fault cleared: %s", name)
+        self._active_faults = faults
+
+    def _bus_fault(self, name: str, detail: str = "") -> None:
+        if name not in self._bus_faults:
+            log.warning("can bus: %s %s", name, detail)
+        self._bus_faults[name] = self._clock.now_s()
+
+    def _send_frame(self, arbitration_id: int, data: bytes) -> bool:
+        if self._port is None:
+            return False
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        try:
+            self._port.bus.send(msg, timeout=_SEND_TIMEOUT_S)
+        except (can.CanError, OSError, ValueError) as err:
+            self._sends_failed += 1
+            self._bus_fault("send_failed", str(err))
+            return False
+        self._frames_sent += 1
+        return True
+
+    def _send_command(self, left_m_s: float, right_m_s: float, enable: bool) -> None:
+        self._counter = (self._counter + 1) % 16
+        data = self._codec.encode_command(left_m_s, right_m_s, enable, self._counter)
+        if self._send_frame(DRIVE_COMMAND_ID, data):
+            self._last_sent = (left_m_s, right_m_s, enable)
+
+    def _send_heartbeat(self, state: NmtState) -> None:
+        self._send_frame(self._codec.heartbeat_id(self._cfg.node_id), self._codec.encode_heartbeat(state))
+
+    async def _tx_loop(self) -> None:
+        heartbeat_s = self._cfg.heartbeat_period_ms / 1000.0
+        next_s = self._clock.now_s()
+        next_heartbeat_s = next_s
+        backoff_s = self._cfg.reopen_initial_ms / 1000.0
+        next_reopen_s = next_s
+        while True:
+            now = self._clock.now_s()
+            if self._reader_dead and now >= next_reopen_s:
+                if await self._reopen():
+                    backoff_s = self._cfg.reopen_initial_ms / 1000.0
+                else:
+                    next_reopen_s = self._clock.now_s() + backoff_s
+                    backoff_s = min(2.0 * backoff_s, self._cfg.reopen_max_ms / 1000.0)
+            faults = self.faults()
+            self._log_transitions(faults)
+            if self._must_stop(faults) or self._command is None:
+                self._send_command(0.0, 0.0, enable=False)
+            else:
+                self._send_command(self._command.left_m_s, self._command.right_m_s, enable=True)
+            if now >= next_heartbeat_s:
+                self._send_heartbeat(NmtState.OPERATIONAL)
+                next_heartbeat_s += heartbeat_s
+                if next_heartbeat_s < now:
+                    next_heartbeat_s = now + heartbeat_s
+            next_s += self._period_s
+            if next_s < self._clock.now_s():
+                # Late: count it and restart the schedule rather than send a burst.
+                self._tx_overruns += 1
+                next_s = self._clock.now_s() + self._period_s
+            await sleep_until(self._clock, next_s)
+
+    async def _reopen(self) -> bool:
+        """Replace a bus whose reader died; False (and the fault stays) if it cannot be opened."""
+        if self._port is not None:
+            self._port.close()
+            self._port = None
+        try:
+            bus = await open_bus_async(self._cfg)
+        except DeviceNotFound as err:
+            log.warning("can bus reopen failed: %s", err)
+            return False
+        self._port = BusPort(bus, asyncio.get_running_loop())
+        self._reader_dead = False
+        self._reopens += 1
+        for check in self._checks.values():
+            check.reset()
+        self._bus_fault("reopened")
+        log.info("can bus reopened on %s %s", self._cfg.interface, self._cfg.channel)
+        return True
+
+    async def _rx_loop(self) -> None:
+        while True:
+            port = self._port
+            if port is None or self._reader_dead:
+                await asyncio.sleep(self._period_s)
+                continue
+            item = await port.queue.get()
+            if port is not self._port:
+                continue  # a frame from a bus since replaced
+            if isinstance(item, BaseException):
+                # The reader thread has ended: the bus must be reopened.
+                self._reader_dead = True
+                self._bus_fault("read_failed", repr(item))
+                continue
+            self.handle_frame(item)
+
+    def handle_frame(self, msg: can.Message) -> None:
+        """Apply one received frame (public so a recorded log can be replayed through it)."""
+        if msg.is_error_frame:
+            for name in decode_error_frame(msg.arbitration_id, bytes(msg.data)):
+                if name in SEVERE_BUS_CONDITIONS:
+                    self._bus_fault(name)
+                else:
+                    log.info("can bus: %s", name)
+            return
+        if msg.is_remote_frame or msg.is_extended_id or msg.arbitration_id == DRIVE_COMMAND_ID:
+            return
+        try:
+            frame = self._codec.decode(msg.arbitration_id, bytes(msg.data))
+        except CodecError as err:
+            if msg.arbitration_id in (WHEEL_ODOMETRY_ID, WHEEL_SPEED_ID, CONTROLLER_STATUS_ID,
+                                      HEARTBEAT_BASE_ID + self._cfg.controller_node_id):
+                self._frames_bad += 1
+                log.debug("bad drive frame: %s", err)
+            return
+        now = self._clock.now_s()
+        if isinstance(frame, HeartbeatFrame):
+            if frame.node_id != self._cfg.controller_node_id:
+                return  # our own heartbeat echoed (udp_multicast) or another node
+            if frame.state == NmtState.BOOTUP:
+                log.warning("motor controller (node %d) booted", frame.node_id)
+                self._wire_travel = None  # its travel restarts: keep our totals continuous
+                for check in self._checks.values():
+                    check.reset()
+            self._controller_heard_s = now
+            return
+        if isinstance(frame, WheelOdometryFrame):
+            self._checks["odometry"].check(frame.counter)
+            if self._wire_travel is not None:
+                self._left_m += wrap_delta(frame.left_m, self._wire_travel[0])
+                self._right_m += wrap_delta(frame.right_m, self._wire_travel[1])
+            self._wire_travel = (frame.left_m, frame.right_m)
+            self._odometry_at_s = now
+        elif isinstance(frame, WheelSpeedFrame):
+            self._checks["speed"].check(frame.counter)
+            self._left_m_s, self._right_m_s = frame.left_m_s, frame.right_m_s
+        elif isinstance(frame, ControllerStatusFrame):
+            self._checks["status"].check(frame.counter)
+            self._controller_faults = frame.faults
+            self._controller_state = frame.state
+        self._controller_heard_s = now

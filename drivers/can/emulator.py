@@ -1,0 +1,472 @@
+"""A motor-controller node for the drive bus, and an slcan (LAWICEL) USB-CAN adapter emulator.
+
+:class:`MotorControllerEmulator` sits on a python-can bus like the real controller: it takes
+``DriveCommand`` frames (CRC and rolling counter checked; a repeated counter does not refresh its
+deadman), and sends ``WheelOdometry`` and ``WheelSpeed`` every 20 ms, ``ControllerStatus`` every
+100 ms and a CANopen heartbeat every 200 ms (the DBC cycle times). Command clamping and the
+deadman are the simulated drive's (:class:`marted.sim.drive_model.DriveModel`): without a fresh
+command for ``sim.drive.deadman_ms`` (250 ms) it brakes the wheels to a stop at
+``sim.drive.brake_decel_m_s2`` (state DEADMAN).
+
+Fidelity: the wheels are a speed loop under an acceleration limit per side (:class:`WheelModel`),
+with no load, slip or terrain (the whole-rover simulation owns those); motor current is a
+simple speed/acceleration proxy; bus voltage and temperature are constants unless a fault is
+injected. It does not model bus arbitration, bit timing or error counters: bus errors are
+injected at the driver's side (error frames, a dropped slcan connection).
+
+:class:`SlcanAdapter` is a TCP server speaking the slcan ASCII protocol (``S6``, ``O``, ``C``,
+``V``, ``N``, ``F``, ``t``/``T``/``r``/``R`` frames) that bridges to a python-can bus, so the
+real slcan backend (``socket://host:port``) can be tested end to end. ``marted can-emulator`` runs
+both standalone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from typing import TYPE_CHECKING
+
+import can
+
+from marted.clock import sleep_until
+from marted.config import RoverConfig, SimDriveConfig
+from marted.sim.drive_model import DriveModel
+
+from .codec import (
+    CONTROLLER_STATUS_ID,
+    DRIVE_COMMAND_ID,
+    FAULT_NAMES,
+    WHEEL_ODOMETRY_ID,
+    WHEEL_SPEED_ID,
+    CodecError,
+    ControllerState,
+    CounterCheck,
+    DriveCodec,
+    DriveCommandFrame,
+    HeartbeatFrame,
+    NmtState,
+)
+from .driver import BusPort
+
+if TYPE_CHECKING:
+    from marted.clock import Clock
+
+log = logging.getLogger(__name__)
+
+_DBC_CONTROLLER_HEARTBEAT_ID = 0x710  # HeartbeatMotorCtrl in the DBC (node 16): its cycle time
+_HARD_FAULTS = frozenset(FAULT_NAMES) - {"command_timeout", "command_invalid"}
+
+
+class WheelModel:
+    """Left and right wheel speeds track their set points under an acceleration limit."""
+
+    def __init__(self, max_accel_m_s2: float = 0.8, max_speed_m_s: float = 0.4) -> None:
+        self.max_accel_m_s2 = max_accel_m_s2
+        self.max_speed_m_s = max_speed_m_s
+        self.left_m = 0.0
+        self.right_m = 0.0
+        self.left_m_s = 0.0
+        self.right_m_s = 0.0
+        self.left_accel_m_s2 = 0.0
+        self.right_accel_m_s2 = 0.0
+
+    def _side(self, v: float, target: float, dt_s: float, decel_m_s2: float | None) -> tuple[float, float]:
+        target = min(self.max_speed_m_s, max(-self.max_speed_m_s, target))
+        dv_max = (self.max_accel_m_s2 if decel_m_s2 is None else decel_m_s2) * dt_s
+        v_new = v + min(dv_max, max(-dv_max, target - v))
+        return v_new, (v_new - v) / dt_s
+
+    def step(self, dt_s: float, left_target_m_s: float, right_target_m_s: float,
+             decel_m_s2: float | None = None) -> None:
+        """Advance ``dt_s``; ``decel_m_s2`` replaces the acceleration limit (a brake)."""
+        if dt_s <= 0.0:
+            return
+        left_v, self.left_accel_m_s2 = self._side(self.left_m_s, left_target_m_s, dt_s, decel_m_s2)
+        right_v, self.right_accel_m_s2 = self._side(self.right_m_s, right_target_m_s, dt_s, decel_m_s2)
+        # Trapezoidal integration of travel over the step.
+        self.left_m += 0.5 * (self.left_m_s + left_v) * dt_s
+        self.right_m += 0.5 * (self.right_m_s + right_v) * dt_s
+        self.left_m_s, self.right_m_s = left_v, right_v
+
+    def currents_a(self) -> tuple[float, float]:
+        def amps(v: float, a: float) -> float:
+            return 0.8 + 6.0 * abs(v) + 4.0 * abs(a)
+
+        return amps(self.left_m_s, self.left_accel_m_s2), amps(self.right_m_s, self.right_accel_m_s2)
+
+
+class MotorControllerEmulator:
+    """The drive motor controller as a bus node (see the module docstring, "Fidelity")."""
+
+    def __init__(self, bus: can.BusABC, codec: DriveCodec, clock: Clock, *, node_id: int = 16,
+                 drive: DriveModel | None = None, model: WheelModel | None = None,
+                 bus_voltage_v: float = 24.0, temperature_c: float = 35.0) -> None:
+        self._bus = bus
+        self._codec = codec
+        self._clock = clock
+        self.node_id = node_id
+        self.drive = drive or DriveModel(SimDriveConfig(), RoverConfig())
+        self.deadman_s = self.drive.deadman_s
+        self.model = model or WheelModel(max_speed_m_s=self.drive.max_speed_m_s)
+        self.bus_voltage_v = bus_voltage_v
+        self.temperature_c = temperature_c
+        self._odometry_s = (codec.cycle_time_ms(WHEEL_ODOMETRY_ID) or 20.0) / 1000.0
+        self._status_s = (codec.cycle_time_ms(CONTROLLER_STATUS_ID) or 100.0) / 1000.0
+        self._heartbeat_s = (codec.cycle_time_ms(_DBC_CONTROLLER_HEARTBEAT_ID) or 200.0) / 1000.0
+        self._port: BusPort | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._check = CounterCheck()
+        self._invalid_until_s = -math.inf
+        self._enabled = False
+        self._faults: set[str] = set()
+        self._silent_until_s = -math.inf
+        self._corrupt = 0
+        self._counters = {WHEEL_ODOMETRY_ID: 0, WHEEL_SPEED_ID: 0, CONTROLLER_STATUS_ID: 0}
+        self.state = ControllerState.INIT
+        self.rx_errors = 0
+        self.commands_accepted = 0
+        self.commands_stale = 0
+        self.deadman_trips = 0
+        self.host_heartbeats = 0
+
+    # --- lifecycle ------------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        self._port = BusPort(self._bus, asyncio.get_running_loop())
+        self._send(self._codec.heartbeat_id(self.node_id), self._codec.encode_heartbeat(NmtState.BOOTUP))
+        self.state = ControllerState.READY
+        self._tasks = [asyncio.create_task(self._rx_loop(), name="can-emulator-rx"),
+                       asyncio.create_task(self._tx_loop(), name="can-emulator-tx")]
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks = []
+        if self._port is not None:
+            self._port.stop_reading()
+            self._port = None
+
+    # --- fault injection ------------------------------------------------------------------------
+
+    def set_fault(self, name: str, active: bool = True) -> None:
+        """Raise or clear a hard controller fault (e.g. ``overcurrent_left``)."""
+        if name not in _HARD_FAULTS:
+            raise ValueError(f"not an injectable controller fault: {name!r}; known: {sorted(_HARD_FAULTS)}")
+        if active:
+            self._faults.add(name)
+        else:
+            self._faults.discard(name)
+
+    def silence(self, duration_s: float) -> None:
+        """Send nothing for a while (a controller that hangs or loses power to its transceiver)."""
+        self._silent_until_s = self._clock.now_s() + duration_s
+
+    def corrupt_next(self, frames: int) -> None:
+        """Send the next ``frames`` frames with a wrong CRC."""
+        self._corrupt += frames
+
+    # --- ground truth ---------------------------------------------------------------------------
+
+    @property
+    def wheel_speeds_m_s(self) -> tuple[float, float]:
+        return self.model.left_m_s, self.model.right_m_s
+
+    @property
+    def travel_m(self) -> tuple[float, float]:
+        return self.model.left_m, self.model.right_m
+
+    # --- internals ------------------------------------------------------------------------------
+
+    def _send(self, arbitration_id: int, data: bytes) -> None:
+        if self._clock.now_s() < self._silent_until_s:
+            return
+        if self._corrupt > 0 and len(data) == 8:
+            self._corrupt -= 1
+            data = data[:7] + bytes([data[7] ^ 0x5A])
+        try:
+            self._bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False),
+                           timeout=0.01)
+        except (can.CanError, OSError) as err:
+            log.debug("emulator send failed: %s", err)
+
+    def _next_counter(self, frame_id: int) -> int:
+        # Each stream counts its own frames (a counter step of one means nothing was lost).
+        self._counters[frame_id] = (self._counters[frame_id] + 1) % 16
+        return self._counters[frame_id]
+
+    def _status_faults(self, now: float) -> set[str]:
+        faults = set(self._faults)
+        if self.drive.deadman_tripped(now):
+            faults.add("command_timeout")
+        if now < self._invalid_until_s:
+            faults.add("command_invalid")
+        return faults
+
+    def _on_frame(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        now = self._clock.now_s()
+        if msg.arbitration_id == DRIVE_COMMAND_ID:
+            try:
+                frame = self._codec.decode(msg.arbitration_id, bytes(msg.data))
+            except CodecError as err:
+                self.rx_errors = min(255, self.rx_errors + 1)
+                self._invalid_until_s = now + 1.0
+                log.debug("emulator rejected command: %s", err)
+                return
+            assert isinstance(frame, DriveCommandFrame)
+            if self._check.check(frame.counter) < 0:
+                self.commands_stale += 1  # repeated counter: a stuck sender, not a fresh command
+                return
+            self.commands_accepted += 1
+            # Enable off is a fresh command to stand still (it refreshes the deadman).
+            if frame.enable:
+                self.drive.command(now, frame.left_m_s, frame.right_m_s)
+            else:
+                self.drive.command(now, 0.0, 0.0)
+            self._enabled = frame.enable
+            return
+        if 0x700 < msg.arbitration_id < 0x780 and msg.arbitration_id != 0x700 + self.node_id:
+            try:
+                hb = self._codec.decode(msg.arbitration_id, bytes(msg.data))
+            except CodecError:
+                return
+            if isinstance(hb, HeartbeatFrame):
+                self.host_heartbeats += 1
+
+    async def _rx_loop(self) -> None:
+        assert self._port is not None
+        while True:
+            item = await self._port.queue.get()
+            if isinstance(item, can.Message):
+                self._on_frame(item)
+            else:
+                log.warning("emulator bus reader failed: %r", item)
+
+    async def _tx_loop(self) -> None:
+        last_s = self._clock.now_s()
+        next_s = last_s
+        next_status_s = last_s
+        next_heartbeat_s = last_s
+        while True:
+            now = self._clock.now_s()
+            dt_s = min(0.1, max(0.0, now - last_s))
+            last_s = now
+            target = self.drive.target(now)
+            decel = target.decel_m_s2
+            if self._faults:
+                state, speeds = ControllerState.FAULT, (0.0, 0.0)
+                decel = self.drive.cfg.brake_decel_m_s2
+            elif target.deadman:
+                if self.state == ControllerState.RUNNING:
+                    self.deadman_trips += 1
+                state, speeds = ControllerState.DEADMAN, (0.0, 0.0)
+            elif not self._enabled:
+                state, speeds = ControllerState.READY, (0.0, 0.0)
+            else:
+                state, speeds = ControllerState.RUNNING, (target.left_m_s, target.right_m_s)
+            self.state = state
+            self.model.step(dt_s, *speeds, decel_m_s2=decel)
+            m = self.model
+            self._send(WHEEL_ODOMETRY_ID,
+                       self._codec.encode_odometry(m.left_m, m.right_m, self._next_counter(WHEEL_ODOMETRY_ID)))
+            self._send(WHEEL_SPEED_ID, self._codec.encode_speed(m.left_m_s, m.right_m_s, *m.currents_a(),
+                                                                self._next_counter(WHEEL_SPEED_ID)))
+            if now >= next_status_s:
+                next_status_s = max(next_status_s + self._status_s, now)
+                self._send(CONTROLLER_STATUS_ID, self._codec.encode_status(
+                    state, tuple(sorted(self._status_faults(now))), self.bus_voltage_v, self.temperature_c,
+                    self.rx_errors, self._next_counter(CONTROLLER_STATUS_ID)))
+            if now >= next_heartbeat_s:
+                next_heartbeat_s = max(next_heartbeat_s + self._heartbeat_s, now)
+                nmt = NmtState.OPERATIONAL if state == ControllerState.RUNNING else NmtState.PRE_OPERATIONAL
+                self._send(self._codec.heartbeat_id(self.node_id), self._codec.encode_heartbeat(nmt))
+            next_s += self._odometry_s
+            if next_s < self._clock.now_s():
+                next_s = self._clock.now_s() + self._odometry_s
+            await sleep_until(self._clock, next_s)
+
+
+# ---------------------------------------------------------------------------------------------
+# slcan adapter
+# ---------------------------------------------------------------------------------------------
+
+_SLCAN_OK = b"\r"
+_SLCAN_ERROR = b"\a"
+_SLCAN_BITRATES = {"S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000,
+                   "S5": 250_000, "S6": 500_000, "S7": 750_000, "S8": 1_000_000, "S9": 83_300}
+
+
+def parse_slcan_frame(line: str) -> can.Message:
+    """A ``t``/``T``/``r``/``R`` slcan line (without CR) as a message; ValueError if malformed."""
+    kind = line[:1]
+    id_len = {"t": 3, "r": 3, "T": 8, "R": 8}.get(kind)
+    if id_len is None:
+        raise ValueError(f"not an slcan frame: {line!r}")
+    head = line[1:1 + id_len + 1]
+    if len(head) != id_len + 1:
+        raise ValueError(f"slcan frame too short: {line!r}")
+    arbitration_id = int(head[:id_len], 16)
+    dlc = int(head[id_len])
+    if dlc > 8 or arbitration_id >= (1 << (11 if id_len == 3 else 29)):
+        raise ValueError(f"slcan frame out of range: {line!r}")
+    remote = kind in "rR"
+    payload = line[2 + id_len:]
+    if remote:
+        if payload:
+            raise ValueError(f"slcan remote frame with data: {line!r}")
+        data = b""
+    else:
+        if len(payload) != 2 * dlc:
+            raise ValueError(f"slcan frame: {dlc} bytes announced, {len(payload)} hex digits sent")
+        data = bytes.fromhex(payload)
+    return can.Message(arbitration_id=arbitration_id, is_extended_id=id_len == 8, is_remote_frame=remote,
+                       dlc=dlc, data=data)
+
+
+def format_slcan_frame(msg: can.Message) -> bytes:
+    if msg.is_extended_id:
+        head = f"{'R' if msg.is_remote_frame else 'T'}{msg.arbitration_id:08X}{msg.dlc:d}"
+    else:
+        head = f"{'r' if msg.is_remote_frame else 't'}{msg.arbitration_id:03X}{msg.dlc:d}"
+    body = "" if msg.is_remote_frame else bytes(msg.data).hex().upper()
+    return (head + body).encode("ascii") + _SLCAN_OK
+
+
+class _SlcanSession(asyncio.Protocol):
+    def __init__(self, adapter: SlcanAdapter) -> None:
+        self._adapter = adapter
+        self._buffer = bytearray()
+        self.transport: asyncio.Transport | None = None
+        self.is_open = False
+        self.bitrate = 0
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        self._adapter.sessions.add(self)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._adapter.sessions.discard(self)
+
+    def data_received(self, data: bytes) -> None:
+        self._buffer.extend(data)
+        while True:
+            cut = self._buffer.find(b"\r")
+            if cut < 0:
+                if len(self._buffer) > 64:  # no slcan line is that long: resynchronise
+                    self._buffer.clear()
+                    self._reply(_SLCAN_ERROR)
+                return
+            line = self._buffer[:cut].decode("ascii", errors="replace").strip("\n")
+            del self._buffer[:cut + 1]
+            self._reply(self._handle(line))
+
+    def _reply(self, data: bytes) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.write(data)
+
+    def _handle(self, line: str) -> bytes:
+        if not line:
+            return _SLCAN_OK
+        cmd = line[0]
+        if line in _SLCAN_BITRATES:
+            if self.is_open:
+                return _SLCAN_ERROR
+            self.bitrate = _SLCAN_BITRATES[line]
+            return _SLCAN_OK
+        if cmd in "OL" and len(line) == 1:
+            if self.bitrate == 0:
+                return _SLCAN_ERROR  # real adapters refuse to open without a bitrate
+            self.is_open = True
+            return _SLCAN_OK
+        if cmd == "C" and len(line) == 1:
+            self.is_open = False
+            return _SLCAN_OK
+        if cmd == "V":
+            return b"V1013" + _SLCAN_OK
+        if cmd == "N":
+            return b"NMRTD" + _SLCAN_OK
+        if cmd == "F":
+            return b"F00" + _SLCAN_OK
+        if cmd in "tTrR":
+            if not self.is_open:
+                return _SLCAN_ERROR
+            try:
+                msg = parse_slcan_frame(line)
+            except ValueError:
+                self._adapter.bad_lines += 1
+                return _SLCAN_ERROR
+            self._adapter.to_bus(msg)
+            return (b"Z" if msg.is_extended_id else b"z") + _SLCAN_OK
+        self._adapter.bad_lines += 1
+        return _SLCAN_ERROR
+
+
+class SlcanAdapter:
+    """A USB-CAN adapter in slcan mode, reached over TCP (``socket://host:port``)."""
+
+    def __init__(self, bus: can.BusABC, host: str = "127.0.0.1", port: int = 0) -> None:
+        self._bus = bus
+        self._host = host
+        self._port = port
+        self._server: asyncio.Server | None = None
+        self._bus_port: BusPort | None = None
+        self._pump: asyncio.Task[None] | None = None
+        self.sessions: set[_SlcanSession] = set()
+        self.bad_lines = 0
+
+    @property
+    def url(self) -> str:
+        assert self._server is not None
+        host, port = self._server.sockets[0].getsockname()[:2]
+        return f"socket://{host}:{port}"
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._server = await loop.create_server(lambda: _SlcanSession(self), self._host, self._port)
+        self._bus_port = BusPort(self._bus, loop)
+        self._pump = asyncio.create_task(self._from_bus(), name="slcan-adapter")
+
+    async def stop(self) -> None:
+        if self._pump is not None:
+            self._pump.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._pump
+            self._pump = None
+        self.drop_connections()
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+            self._server = None
+        if self._bus_port is not None:
+            self._bus_port.stop_reading()
+            self._bus_port = None
+
+    def drop_connections(self) -> None:
+        """Fault injection: the USB cable is pulled (every host connection is closed)."""
+        for session in list(self.sessions):
+            if session.transport is not None:
+                session.transport.abort()
+
+    def to_bus(self, msg: can.Message) -> None:
+        try:
+            self._bus.send(msg, timeout=0.01)
+        except (can.CanError, OSError) as err:
+            log.debug("slcan adapter: bus send failed: %s", err)
+
+    async def _from_bus(self) -> None:
+        assert self._bus_port is not None
+        while True:
+            item = await self._bus_port.queue.get()
+            if not isinstance(item, can.Message) or item.is_error_frame:
+                continue
+            line = format_slcan_frame(item)
+            for session in list(self.sessions):
+                if session.is_open:
+                    session._reply(line)

@@ -1,0 +1,348 @@
+"""The CAN drive driver against the motor-controller emulator on real python-can buses.
+
+Buses: ``virtual`` (both nodes in this process), slcan through the slcan adapter emulator over
+TCP (``socket://``), ``udp_multicast`` with the emulator in another process, socketcan when the
+kernel has AF_CAN (it does not on the test machines: skipped).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import socket
+import sys
+import uuid
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import pytest
+
+from marted.clock import LoopClock
+from marted.config import Config
+from marted.drivers.can.codec import DriveCodec
+from marted.drivers.can.driver import CanDrive, open_bus
+from marted.drivers.can.emulator import MotorControllerEmulator, SlcanAdapter, WheelModel
+from marted.hal import DeviceNotFound, Drive
+from marted.messages import DriveCommand
+
+ROOT = Path(__file__).resolve().parents[2]
+DBC = str(ROOT / "configs" / "marted_drive.dbc")
+
+
+def make_config(**can_updates: object) -> Config:
+    updates: dict[str, object] = {"interface": "virtual", "channel": f"test-{uuid.uuid4().hex}", "dbc_path": DBC}
+    updates.update(can_updates)
+    return Config().with_updates(can=updates)
+
+
+@dataclass
+class Bench:
+    config: Config
+    clock: LoopClock
+    drive: CanDrive
+    emulator: MotorControllerEmulator
+    extra_bus: can.BusABC  # a third node on the bus: fault injection and raw senders
+
+
+@contextlib.asynccontextmanager
+async def bench(**can_updates: object) -> AsyncIterator[Bench]:
+    config = make_config(**can_updates)
+    clock = LoopClock(asyncio.get_running_loop())
+    emu_bus = open_bus(config.can)
+    extra = open_bus(config.can)
+    emulator = MotorControllerEmulator(emu_bus, DriveCodec.from_file(DBC), clock,
+                                       model=WheelModel(max_accel_m_s2=0.8, max_speed_m_s=0.4))
+    drive = CanDrive(config, clock)
+    await drive.start()  # first, so its unwrapped travel starts with the emulator's at zero
+    await emulator.start()
+    try:
+        yield Bench(config, clock, drive, emulator, extra)
+    finally:
+        await drive.stop()
+        await emulator.stop()
+        emu_bus.shutdown()
+        extra.shutdown()
+
+
+async def drive_for(b: Bench, left_m_s: float, right_m_s: float, duration_s: float, step_s: float = 0.02) -> None:
+    end = b.clock.now_s() + duration_s
+    while b.clock.now_s() < end:
+        await b.drive.send(DriveCommand(b.clock.now_s(), left_m_s, right_m_s))
+        await asyncio.sleep(step_s)
+
+
+async def drive_until(b: Bench, left_m_s: float, right_m_s: float, predicate, timeout_s: float) -> None:  # type: ignore[no-untyped-def]
+    end = b.clock.now_s() + timeout_s
+    while not predicate():
+        if b.clock.now_s() > end:
+            raise AssertionError(f"condition not met within {timeout_s} s while driving")
+        await b.drive.send(DriveCommand(b.clock.now_s(), left_m_s, right_m_s))
+        await asyncio.sleep(0.02)
+
+
+async def wait_for(predicate, timeout_s: float, step_s: float = 0.01) -> float:  # type: ignore[no-untyped-def]
+    """Seconds until ``predicate()`` held; fails the test after ``timeout_s``."""
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    while not predicate():
+        if loop.time() - t0 > timeout_s:
+            raise AssertionError(f"condition not met within {timeout_s} s")
+        await asyncio.sleep(step_s)
+    return loop.time() - t0
+
+
+async def test_driver_implements_the_drive_seam_and_tracks_emulated_wheels() -> None:
+    async with bench() as b:
+        assert isinstance(b.drive, Drive)
+        await drive_for(b, 0.3, -0.2, 1.2)
+        odo = b.drive.odometry()
+        true_left, true_right = b.emulator.travel_m
+        assert odo.faults == ()
+        assert odo.left_m_s == pytest.approx(0.3, abs=0.002)
+        assert odo.right_m_s == pytest.approx(-0.2, abs=0.002)
+        # Travel: 1 mm wire resolution plus at most one 20 ms frame in flight (0.3 m/s * 20 ms).
+        assert odo.left_m == pytest.approx(true_left, abs=0.0075)
+        assert odo.right_m == pytest.approx(true_right, abs=0.0055)
+        assert true_left > 0.25
+        assert b.clock.now_s() - odo.t_s < 0.05
+        stats = b.drive.stats()
+        assert stats.frames_bad == 0 and stats.frames_lost == 0 and stats.sends_failed == 0
+        assert b.emulator.commands_accepted > 15 and b.emulator.commands_stale == 0
+        assert b.emulator.host_heartbeats >= 3
+
+
+async def test_driver_deadman_stops_wheels_when_the_daemon_stops_updating() -> None:
+    async with bench() as b:
+        await drive_for(b, 0.3, 0.3, 0.8)
+        assert b.emulator.wheel_speeds_m_s[0] == pytest.approx(0.3)
+        # No more send(): within command_timeout (200 ms) the driver sends zero, then the wheels ramp down.
+        t = await wait_for(lambda: b.emulator.wheel_speeds_m_s == (0.0, 0.0), timeout_s=1.5)
+        assert 0.2 < t < 0.2 + 0.3 / 0.8 + 0.15
+        assert "command_stale" in b.drive.odometry().faults
+        assert b.drive.last_sent == (0.0, 0.0, False)
+        assert b.emulator.deadman_trips == 0  # the driver stopped them, not the controller's own deadman
+
+
+async def test_controller_deadman_stops_wheels_when_commands_stop() -> None:
+    async with bench() as b:
+        await b.drive.stop()  # this test is the only sender now: raw frames from the third node
+        codec = DriveCodec.from_file(DBC)
+        for counter in range(1, 16):
+            b.extra_bus.send(can.Message(arbitration_id=0x100, is_extended_id=False,
+                                         data=codec.encode_command(0.4, 0.4, True, counter)))
+            await asyncio.sleep(0.05)
+        assert b.emulator.wheel_speeds_m_s[0] == pytest.approx(0.4)
+        t = await wait_for(lambda: b.emulator.wheel_speeds_m_s == (0.0, 0.0), timeout_s=1.5)
+        # Controller deadman 250 ms after the last frame, then a brake from 0.4 m/s at 3 m/s^2.
+        assert 0.25 + 0.4 / 3.0 - 0.06 < t < 0.25 + 0.4 / 3.0 + 0.15
+        assert b.emulator.deadman_trips == 1
+
+
+async def test_a_stuck_sender_repeating_its_counter_does_not_hold_the_deadman_off() -> None:
+    async with bench() as b:
+        await b.drive.stop()
+        codec = DriveCodec.from_file(DBC)
+        frozen = can.Message(arbitration_id=0x100, is_extended_id=False,
+                             data=codec.encode_command(0.4, 0.4, True, 7))
+        b.extra_bus.send(frozen)
+        await asyncio.sleep(0.05)
+        for _ in range(30):  # the same frame, over and over, for 1.5 s
+            b.extra_bus.send(frozen)
+            await asyncio.sleep(0.05)
+        assert b.emulator.wheel_speeds_m_s == (0.0, 0.0)
+        assert b.emulator.commands_stale >= 29
+        assert b.emulator.deadman_trips == 1
+
+
+async def test_controller_fault_holds_the_wheels_and_is_reported() -> None:
+    async with bench() as b:
+        await drive_for(b, 0.2, 0.2, 0.5)
+        b.emulator.set_fault("overcurrent_left")
+        await drive_for(b, 0.2, 0.2, 0.4)
+        assert "controller:overcurrent_left" in b.drive.odometry().faults
+        assert "controller:fault_state" in b.drive.odometry().faults
+        assert b.drive.last_sent == (0.0, 0.0, False)
+        assert b.emulator.wheel_speeds_m_s == (0.0, 0.0)
+        b.emulator.set_fault("overcurrent_left", active=False)
+        await drive_for(b, 0.2, 0.2, 0.6)
+        assert b.drive.odometry().faults == ()
+        assert b.emulator.wheel_speeds_m_s[0] == pytest.approx(0.2)
+        with pytest.raises(ValueError, match="not an injectable controller fault: 'melted'"):
+            b.emulator.set_fault("melted")
+
+
+async def test_silent_controller_is_a_fault_and_the_drive_holds() -> None:
+    async with bench() as b:
+        await drive_for(b, 0.2, 0.2, 0.4)
+        b.emulator.silence(0.6)
+        await drive_for(b, 0.2, 0.2, 0.45)
+        assert "odometry_stale" in b.drive.odometry().faults
+        assert b.drive.last_sent == (0.0, 0.0, False)
+        await drive_for(b, 0.2, 0.2, 0.5)
+        assert b.drive.odometry().faults == ()
+        assert b.drive.last_sent == (0.2, 0.2, True)
+
+
+async def test_bus_off_error_frame_stops_the_drive_until_the_bus_recovers() -> None:
+    async with bench(fault_hold_ms=300.0) as b:
+        await drive_for(b, 0.2, 0.2, 0.4)
+        # A SocketCAN error frame (CAN_ERR_BUSOFF) as the kernel would deliver it.
+        b.extra_bus.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))
+        await drive_for(b, 0.2, 0.2, 0.1)
+        assert "bus:bus_off" in b.drive.odometry().faults
+        assert b.drive.last_sent == (0.0, 0.0, False)
+        t = await wait_for(lambda: "bus:bus_off" not in b.drive.faults(), timeout_s=1.0)
+        assert t > 0.1  # held for fault_hold_ms (300 ms, 100 ms of it already spent above)
+        await drive_for(b, 0.2, 0.2, 0.2)
+        assert b.drive.last_sent == (0.2, 0.2, True)
+
+
+async def test_corrupted_frames_are_counted_and_skipped() -> None:
+    async with bench() as b:
+        await drive_for(b, 0.1, 0.1, 0.3)
+        b.emulator.corrupt_next(6)
+        await drive_for(b, 0.1, 0.1, 0.4)
+        stats = b.drive.stats()
+        assert stats.frames_bad == 6
+        odo = b.drive.odometry()
+        assert odo.faults == ()
+        assert odo.left_m == pytest.approx(b.emulator.travel_m[0], abs=0.004)
+
+
+async def test_non_finite_command_is_refused_and_the_deadman_takes_over() -> None:
+    async with bench() as b:
+        await drive_for(b, 0.2, 0.2, 0.3)
+        with pytest.raises(ValueError, match=r"drive command right_m_s must be finite \(got nan\)"):
+            await b.drive.send(DriveCommand(b.clock.now_s(), 0.2, float("nan")))
+        await wait_for(lambda: b.emulator.wheel_speeds_m_s == (0.0, 0.0), timeout_s=1.0)
+
+
+async def test_controller_reboot_keeps_travel_continuous() -> None:
+    async with bench() as b:
+        await drive_for(b, 0.3, 0.3, 0.6)
+        before = b.drive.odometry().left_m
+        # Power-cycle: a fresh node (travel from zero) announces BOOTUP on the same bus.
+        await b.emulator.stop()
+        b.emulator.model = WheelModel(0.8, 0.4)
+        await b.emulator.start()
+        await drive_for(b, 0.3, 0.3, 0.6)
+        after = b.drive.odometry().left_m
+        assert after > before + 0.05  # no jump back to zero
+        assert after - before == pytest.approx(b.emulator.travel_m[0], abs=0.01)
+
+
+def test_open_errors_name_the_fix() -> None:
+    with pytest.raises(DeviceNotFound, match=r"can: cannot open slcan bus '/dev/ttyMARTED-NONE'.*plug in"):
+        open_bus(make_config(interface="slcan", channel="/dev/ttyMARTED-NONE").can)
+    if not _has_af_can():
+        with pytest.raises(DeviceNotFound, match=r"can: .*socketcan.*ip link set can0 up type can bitrate 500000"):
+            open_bus(make_config(interface="socketcan", channel="can0").can)
+
+
+async def test_start_fails_cleanly_without_a_bus() -> None:
+    config = make_config(interface="slcan", channel="socket://127.0.0.1:1")
+    drive = CanDrive(config, LoopClock(asyncio.get_running_loop()))
+    with pytest.raises(DeviceNotFound, match="slcan"):
+        await drive.start()
+    await drive.stop()
+
+
+async def test_slcan_over_tcp_through_the_adapter_emulator_and_reconnect() -> None:
+    config = make_config()
+    clock = LoopClock(asyncio.get_running_loop())
+    emu_bus, adapter_bus = open_bus(config.can), open_bus(config.can)
+    emulator = MotorControllerEmulator(emu_bus, DriveCodec.from_file(DBC), clock)
+    adapter = SlcanAdapter(adapter_bus)
+    await adapter.start()
+    await emulator.start()
+    slcan_config = config.with_updates(can={"interface": "slcan", "channel": adapter.url, "reopen_initial_ms": 50.0})
+    b = Bench(slcan_config, clock, CanDrive(slcan_config, clock), emulator, adapter_bus)
+    try:
+        await b.drive.start()
+        await drive_for(b, 0.25, 0.25, 1.0)
+        assert b.emulator.wheel_speeds_m_s[0] == pytest.approx(0.25)
+        assert b.drive.odometry().faults == ()
+        assert b.drive.odometry().left_m_s == pytest.approx(0.25, abs=0.002)
+        # Pull the cable: the reader dies, the drive holds, reopens with backoff and resumes.
+        adapter.drop_connections()
+        await drive_for(b, 0.25, 0.25, 0.15)
+        assert any(f.startswith("bus:") for f in b.drive.faults())
+        await drive_until(b, 0.25, 0.25, lambda: b.drive.stats().reopens >= 1, timeout_s=3.0)
+        await drive_until(b, 0.25, 0.25, lambda: b.drive.last_sent == (0.25, 0.25, True), timeout_s=3.0)
+        assert b.drive.odometry().faults == ()
+        assert adapter.bad_lines == 0
+    finally:
+        await b.drive.stop()
+        await emulator.stop()
+        await adapter.stop()
+        emu_bus.shutdown()
+        adapter_bus.shutdown()
+
+
+def _has_af_can() -> bool:
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except (OSError, AttributeError):
+        return False
+    s.close()
+    return True
+
+
+@pytest.mark.skipif(not _has_af_can(), reason="no AF_CAN in this kernel (no vcan): socketcan runs on the rover")
+async def test_socketcan_vcan0() -> None:
+    async with bench(interface="socketcan", channel="vcan0") as b:
+        await drive_for(b, 0.2, 0.2, 0.5)
+        assert b.drive.odometry().faults == ()
+
+
+def _multicast_works(group: str, port: int) -> bool:
+    try:
+        a = can.Bus(interface="udp_multicast", channel=group, port=port)
+    except (can.CanError, OSError):
+        return False
+    try:
+        a.send(can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False))
+        return a.recv(0.5) is not None  # multicast loopback delivers our own frame when routing works
+    finally:
+        a.shutdown()
+
+
+async def test_udp_multicast_across_two_processes() -> None:
+    group, port = "239.74.163.7", 43000 + uuid.uuid4().int % 2000
+    if not _multicast_works(group, port):
+        pytest.skip("IPv4 multicast on loopback is not routed on this machine")
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "marted.cli", "can-emulator", "--interface", "udp_multicast", "--channel", group,
+        "--udp-port", str(port), "--duration-s", "8", "--config", str(ROOT / "configs" / "sim.toml"),
+        cwd=ROOT, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        line = (await asyncio.wait_for(proc.stdout.readline(), timeout=8.0)).decode()
+        if '"event": "listening"' not in line:
+            raise AssertionError(f"emulator did not start: {line!r} {(await proc.stderr.read()).decode()}")
+        assert json.loads(line) == {"event": "listening", "node_id": 16, "interface": "udp_multicast",
+                                    "channel": group}
+        config = make_config(interface="udp_multicast", channel=group, udp_port=port)
+        clock = LoopClock(asyncio.get_running_loop())
+        drive = CanDrive(config, clock)
+        await drive.start()
+        try:
+            await wait_for(lambda: drive.odometry().faults == ("command_stale",), timeout_s=3.0)
+            for _ in range(60):
+                await drive.send(DriveCommand(clock.now_s(), 0.3, 0.1))
+                await asyncio.sleep(0.02)
+            odo = drive.odometry()
+            assert odo.faults == ()
+            assert odo.left_m_s == pytest.approx(0.3, abs=0.002)
+            assert odo.right_m_s == pytest.approx(0.1, abs=0.002)
+            assert odo.left_m > 0.15
+        finally:
+            await drive.stop()
+    finally:
+        if proc.returncode is None:
+            proc.terminate()
+        await asyncio.wait_for(proc.wait(), timeout=5.0)
