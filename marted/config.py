@@ -247,8 +247,9 @@ class LocalizationConfig(Section):
     min_axis_points: Annotated[int, Field(ge=3)] = 10  # inliers needed on x walls and on y walls
     # ... spread over at least this much of one wall on each axis (longer than a pillar face).
     min_wall_span_m: Pos = 0.5
-    # Candidates scoring at least this fraction of the best are equally viable (symmetry).
-    viable_score_ratio: Annotated[float, Field(gt=0, le=1)] = 0.85
+    # Candidates scoring at least this fraction of the best are equally viable (symmetry). At
+    # least 0.7: the matcher fits in full only candidates above 0.6 of the best.
+    viable_score_ratio: Annotated[float, Field(ge=0.7, le=1)] = 0.85
     start_zone_margin_m: NonNeg = 0.25
     max_yaw_hint_error_deg: Annotated[float, Field(gt=0, le=90)] = 45.0
     # Added to the least-squares covariance: wall flatness and map errors the noise model lacks.
@@ -265,6 +266,14 @@ class LocalizationConfig(Section):
     ahrs_offset_sigma_deg: NonNeg = 2.0  # initial uncertainty of that offset
     gate_chi2: Pos = 16.27  # 3 dof, 99.9 %
     reset_after_rejections: Annotated[int, Field(ge=1)] = 3
+
+    @model_validator(mode="after")
+    def _consistent(self) -> LocalizationConfig:
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError("needs min_range_m < max_range_m")
+        if self.coarse_tolerance_m < self.inlier_tolerance_m:
+            raise ValueError("needs coarse_tolerance_m >= inlier_tolerance_m")
+        return self
 
 
 class PerceptionConfig(Section):
@@ -441,6 +450,48 @@ class SimConfig(Section):
     unmapped_boxes: tuple[Box, ...] = ()
 
 
+# ---------------------------------------------------------------------------------------------
+# Flight recording, live view and the operator link
+# ---------------------------------------------------------------------------------------------
+
+
+class RecordingConfig(Section):
+    """MCAP flight recording (:mod:`marted.io.recorder`)."""
+
+    enabled: bool = True
+    dir: str = "recordings"  # relative to paths.state_dir
+    rotate_mb: Annotated[float, Field(gt=0, le=4096)] = 256.0
+    rotate_s: Annotated[float, Field(gt=0)] = 900.0
+    # A kill -9 loses at most this much: the open chunk is written out at least this often.
+    flush_ms: Annotated[int, Field(ge=10, le=1000)] = 500
+    # Topics to record; empty records every channel.
+    channels: tuple[str, ...] = ()
+
+
+class LiveConfig(Section):
+    """Optional Foxglove WebSocket live view (:mod:`marted.live`)."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8765
+
+
+class OperatorConfig(Section):
+    """The command-center link (:mod:`marted.operator`): UDP, HMAC-SHA256, time-based counters."""
+
+    enabled: bool = False
+    host: str = "0.0.0.0"
+    port: Annotated[int, Field(ge=0, le=65535)] = 47800
+    key_path: str = "operator.key"  # relative to paths.state_dir; mode 0600
+    telemetry_period_ms: Annotated[int, Field(ge=100, le=60000)] = 1000
+    # The competition deducts points for bandwidth: every byte the link sends (IP and UDP headers
+    # included) counts against this.
+    budget_bytes_per_min: Annotated[int, Field(ge=500, le=1_000_000)] = 10000
+    # Commands whose time-based counter is further than this from the rover's wall clock are
+    # refused (a replay recorded before a restart cannot come back).
+    max_clock_skew_s: Annotated[float, Field(gt=0, le=3600)] = 30.0
+
+
 class PathsConfig(Section):
     state_dir: str = "/var/lib/marted"
     log_dir: str = "/var/log/marted"
@@ -469,6 +520,9 @@ class Config(Section):
     sim: SimConfig = SimConfig()
     paths: PathsConfig = PathsConfig()
     logging: LoggingConfig = LoggingConfig()
+    recording: RecordingConfig = RecordingConfig()
+    live: LiveConfig = LiveConfig()
+    operator: OperatorConfig = OperatorConfig()
 
     def with_updates(self, **sections: dict[str, Any]) -> Config:
         """A copy with some keys of some sections replaced, validated like a file."""

@@ -1,0 +1,75 @@
+"""``marted localize``: landmark localization of recorded 2D scans against the arena map."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from typing import Any
+
+from marted.commands import add_config_argument, config_from_args
+
+NAME = "localize"
+HELP = "localize the LIDAR from 2D scans (CSV) against the arena walls; one JSON line per file"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scan", metavar="FILE", nargs="+", required=True,
+                        help="CSV: one column of 1081 ranges in metres (UTM-30LX step order, <= 0 or "
+                             "empty: no return) or two columns angle_deg,range_m")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--initial", action="store_true",
+                      help="initial fix: the rover stands in the start zone (breaks the arena's symmetry)")
+    mode.add_argument("--yaw-hint", metavar="DEG", type=float,
+                      help="AHRS yaw in the arena frame (deg): the candidate nearest to it is taken")
+    add_config_argument(parser)
+
+
+def _num(v: float, digits: int) -> float | None:
+    return round(v, digits) if math.isfinite(v) else None
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    import numpy as np
+
+    from marted.localization.matching import Fix, Localizer
+    from marted.localization.scan_io import ScanFileError, read_scan_csv
+
+    config = config_from_args(args)
+    localizer = Localizer(config)
+    localizer.warm_up()  # so elapsed_ms times the localization, not loading compiled kernels
+    hint = None if args.yaw_hint is None else math.radians(args.yaw_hint)
+    any_ok = False
+    for path in args.scan:
+        out: dict[str, Any] = {"file": path}
+        t0 = time.perf_counter()
+        try:
+            scan = read_scan_csv(path)
+        except ScanFileError as err:
+            fix = Fix.failed(str(err))
+        else:
+            fix = localizer.fix(scan.angles_rad, scan.ranges_m, initial=args.initial, yaw_hint_rad=hint)
+        elapsed_ms = (time.perf_counter() - t0) * 1000.0
+        sd = np.sqrt(np.abs(np.diag(fix.cov)))
+        out.update({
+            "ok": fix.ok,
+            "x_m": _num(fix.x_m, 4),
+            "y_m": _num(fix.y_m, 4),
+            "yaw_deg": _num(math.degrees(fix.yaw_rad), 3),
+            "sigma_x_m": _num(float(sd[0]), 5),
+            "sigma_y_m": _num(float(sd[1]), 5),
+            "sigma_yaw_deg": _num(math.degrees(float(sd[2])), 4),
+            "cov_xy_m2": _num(float(fix.cov[0, 1]), 9),
+            "candidates": [{"x_m": round(c.x_m, 4), "y_m": round(c.y_m, 4),
+                            "yaw_deg": round(math.degrees(c.yaw_rad), 3), "score": round(c.score, 4),
+                            "inliers": c.inliers} for c in fix.candidates],
+            "valid_points": fix.valid_points,
+            "lines": fix.lines,
+            "elapsed_ms": round(elapsed_ms, 3),
+            "reason": fix.reason or None,
+        })
+        any_ok = any_ok or fix.ok
+        print(json.dumps(out), flush=True)
+    return 0 if any_ok else 1

@@ -1,0 +1,535 @@
+"""Map matching of extracted lines against the a priori arena walls, and symmetry breaking.
+
+Thesis 3.2: every transform that links the extracted lines to the map is generated and graded;
+longer lines that agree with the walls count more; the symmetry of the rectangle is broken by
+the start zone (initial fix) or by the AHRS yaw (later fixes). Here:
+
+1. **Yaw hypotheses**: the longest lines, each matched to each of the four wall directions.
+2. **Translations**: under a yaw hypothesis every line lies along x or along y; the side of the
+   sensor it lies on names its wall (a line below the sensor along x can only be the right-hand
+   wall), so its normal offset fixes one coordinate. Pairing an x line with a y line is matching
+   their extrapolated corner with the map corner. An axis with fewer than two lines also gets
+   the extreme returns along it as proposals (an end wall seen in too few returns for a line).
+3. **Score**: all valid returns are moved by the candidate and those within a gate of a wall
+   count, each weighted by its range (about the scan length it stands for): long lines that
+   fit a wall in slope and offset count most, and the score is the fraction of the scan the
+   map explains.
+4. **Refinement**: Gauss-Newton on point-to-wall distances over the inliers, with a shrinking
+   gate and Huber weights, first on a sample of the returns for the best few candidates, then
+   in full for those near the best; the covariance is ``sigma^2 (J^T J)^-1``.
+5. **Checks**: the sensor must lie in the arena, and each axis needs inliers spread over a
+   stretch of one wall away from its corners (so a pillar face or the corner returns of a side
+   wall cannot pose as an end wall); otherwise the walls seen do not fix the pose.
+
+Results are the sensor pose in the arena frame. No I/O; "no fix" is a result with a reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from marted.arena import ArenaMap
+from marted.config import Config, LocalizationConfig
+from marted.localization._jit import njit
+from marted.localization.lines import LENGTH_M, NORMAL_RAD, OFFSET_M, compact_points, extract_line_table
+from marted.messages import FloatArray, LidarScan
+
+# Walls by index, with the direction of their outward normal seen from inside the arena.
+START, FAR, RIGHT, LEFT = 0, 1, 2, 3
+_WALL_NORMAL_RAD = np.array([math.pi, 0.0, -math.pi / 2, math.pi / 2])
+
+# Candidate table columns.
+C_YAW, C_TX, C_TY, C_SCORE, C_INLIERS, C_XIN, C_YIN, C_COV = 0, 1, 2, 3, 4, 5, 6, 7
+C_XSPAN, C_YSPAN = C_COV + 9, C_COV + 10  # longest stretch of one x wall / one y wall seen
+C_COLUMNS = C_COV + 11
+
+_YAW_LINES = 3  # longest lines that propose yaw hypotheses
+_AXIS_LINES = 2  # longest lines per axis that propose a coordinate
+_REFINE = 8  # best coarse candidates refined
+_ITERATIONS = 8
+_STAGE1_ITERATIONS = 4
+# First-stage results below this fraction of the best are not fitted in full (nor reported);
+# well below any useful viable_score_ratio, so every candidate that could be chosen is.
+_FULL_FRACTION = 0.6
+# Coarse candidates scoring below this fraction of the best are not refined.
+_REFINE_FRACTION = 0.5
+_COARSE_POINTS = 192
+_HUBER_M = 0.015  # 1.5 sigma of the range noise
+_SAME_YAW_RAD = math.radians(2.0)
+_SAME_POSE_M = 0.05
+_SAME_POSE_RAD = math.radians(3.0)
+_OUTSIDE_M = 0.05  # noise allowance for a sensor right at a wall
+
+
+@njit
+def _wrap(a: float) -> float:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@njit
+def _score(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: float, ty: float,
+           L: float, W: float, tol: float, stride: int) -> float:
+    c = np.cos(yaw)
+    s = np.sin(yaw)
+    total = 0.0
+    for i in range(0, px.shape[0], stride):
+        qx = c * px[i] - s * py[i] + tx
+        qy = s * px[i] + c * py[i] + ty
+        d = min(abs(qx), abs(L - qx), abs(qy), abs(W - qy))
+        # Inside the rectangle the distance to the boundary is the nearest of the four walls;
+        # outside, a point near the wall line but beyond the corner is no inlier.
+        if d < tol and qx > -tol and qx < L + tol and qy > -tol and qy < W + tol:
+            total += wt[i]
+    return total
+
+
+@njit
+def _inv3(H: FloatArray) -> tuple[FloatArray, float]:
+    a, b, c = H[0, 0], H[0, 1], H[0, 2]
+    d, e, f = H[1, 0], H[1, 1], H[1, 2]
+    g, h, k = H[2, 0], H[2, 1], H[2, 2]
+    A = e * k - f * h
+    B = -(d * k - f * g)
+    C = d * h - e * g
+    det = a * A + b * B + c * C
+    inv = np.empty((3, 3))
+    if abs(det) < 1e-300:
+        inv[:, :] = np.inf
+        return inv, det
+    inv[0, 0] = A / det
+    inv[0, 1] = -(b * k - c * h) / det
+    inv[0, 2] = (b * f - c * e) / det
+    inv[1, 0] = B / det
+    inv[1, 1] = (a * k - c * g) / det
+    inv[1, 2] = -(a * f - c * d) / det
+    inv[2, 0] = C / det
+    inv[2, 1] = -(a * h - b * g) / det
+    inv[2, 2] = (a * e - b * d) / det
+    return inv, det
+
+
+@njit
+def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: float, ty: float,
+            L: float, W: float, coarse_tol: float, fine_tol: float, stride: int, iterations: int,
+            out: FloatArray) -> None:
+    """Gauss-Newton on the signed point-to-wall distances of the inliers; fills one table row.
+
+    The gate shrinks from ``coarse_tol`` to ``fine_tol``; ``stride`` > 1 uses a sample of the
+    returns (a cheap first stage that sorts out which candidates deserve the full fit).
+    """
+    n = px.shape[0]
+    H = np.zeros((3, 3))
+    g = np.zeros(3)
+    J = np.zeros(3)
+    lo = np.empty(4)  # per wall: extent of its inliers along the wall
+    hi = np.empty(4)
+    converged = False
+    for it in range(iterations + 1):
+        last = converged or it == iterations
+        tol = max(fine_tol, coarse_tol * 0.5**it)
+        c = np.cos(yaw)
+        s = np.sin(yaw)
+        H[:, :] = 0.0
+        g[:] = 0.0
+        rss = 0.0
+        count = 0
+        score = 0.0
+        x_in = 0
+        y_in = 0
+        lo[:] = np.inf
+        hi[:] = -np.inf
+        for i in range(0, n, stride):
+            rx = c * px[i] - s * py[i]  # the return relative to the sensor, arena axes
+            ry = s * px[i] + c * py[i]
+            qx = rx + tx
+            qy = ry + ty
+            if qx < -tol or qx > L + tol or qy < -tol or qy > W + tol:
+                continue
+            # Signed distance to each wall line, positive inside; the nearest wall owns it.
+            r = qx
+            J[0], J[1], J[2] = 1.0, 0.0, -ry
+            w = START
+            if abs(L - qx) < abs(r):
+                r = L - qx
+                J[0], J[1], J[2] = -1.0, 0.0, ry
+                w = FAR
+            if abs(qy) < abs(r):
+                r = qy
+                J[0], J[1], J[2] = 0.0, 1.0, rx
+                w = RIGHT
+            if abs(W - qy) < abs(r):
+                r = W - qy
+                J[0], J[1], J[2] = 0.0, -1.0, -rx
+                w = LEFT
+            if abs(r) > tol:
+                continue
+            # Huber weights while refining; the final pass gives plain least-squares J^T J.
+            h = 1.0 if (last or abs(r) <= _HUBER_M) else _HUBER_M / abs(r)
+            g[0] += h * J[0] * r
+            g[1] += h * J[1] * r
+            g[2] += h * J[2] * r
+            H[0, 0] += h * J[0] * J[0]
+            H[0, 1] += h * J[0] * J[1]
+            H[0, 2] += h * J[0] * J[2]
+            H[1, 1] += h * J[1] * J[1]
+            H[1, 2] += h * J[1] * J[2]
+            H[2, 2] += h * J[2] * J[2]
+            rss += r * r
+            count += 1
+            score += wt[i]
+            # Support per axis: returns of a side wall right at a corner also fall within the
+            # gate of the end wall, so returns near the wall ends do not count.
+            along = qy if w < RIGHT else qx
+            end = W if w < RIGHT else L
+            if 2.0 * fine_tol < along < end - 2.0 * fine_tol:
+                lo[w] = min(lo[w], along)
+                hi[w] = max(hi[w], along)
+                if w < RIGHT:  # the start and far walls fix x
+                    x_in += 1
+                else:
+                    y_in += 1
+        H[1, 0] = H[0, 1]
+        H[2, 0] = H[0, 2]
+        H[2, 1] = H[1, 2]
+        inv, det = _inv3(H)
+        if last or not np.isfinite(det) or abs(det) < 1e-300:
+            break
+        step = -(inv @ g)
+        tx += step[0]
+        ty += step[1]
+        yaw += step[2]
+        # Converged at the final gate: one more pass gives the plain least-squares statistics.
+        converged = tol <= fine_tol and abs(step[0]) + abs(step[1]) < 1e-4 and abs(step[2]) < 1e-5
+    out[C_YAW] = _wrap(yaw)
+    out[C_TX] = tx
+    out[C_TY] = ty
+    out[C_SCORE] = score
+    out[C_INLIERS] = count
+    out[C_XIN] = x_in
+    out[C_YIN] = y_in
+    # Only a stretch of an end wall itself fixes the coordinate across it.
+    out[C_XSPAN] = max(hi[START] - lo[START], hi[FAR] - lo[FAR], 0.0)
+    out[C_YSPAN] = max(hi[RIGHT] - lo[RIGHT], hi[LEFT] - lo[LEFT], 0.0)
+    sigma2 = rss / (count - 3) if count > 3 else np.inf
+    inv, det = _inv3(H)
+    for a in range(3):
+        for b in range(3):
+            out[C_COV + 3 * a + b] = sigma2 * inv[a, b]
+
+
+@njit
+def match_table(px: FloatArray, py: FloatArray, wt: FloatArray, lines: FloatArray, L: float, W: float,
+                angle_tol: float, coarse_tol: float, fine_tol: float) -> FloatArray:
+    """Refined candidate transforms (sensor pose in the arena), one table row each.
+
+    Every yaw hypothesis is tried even when the caller has a yaw hint: a candidate is viable
+    only against the best score over all of them, so a hint off by 90 deg cannot promote a
+    poor transform.
+    """
+    k = lines.shape[0]
+    if k == 0 or px.shape[0] < 3:
+        return np.empty((0, C_COLUMNS))
+    order = np.argsort(-lines[:, LENGTH_M])
+    # 1. Yaw hypotheses: a long line matched to each of the four wall directions.
+    yaws = np.empty(4 * _YAW_LINES)
+    ny = 0
+    for oi in range(min(_YAW_LINES, k)):
+        alpha = lines[order[oi], NORMAL_RAD]
+        for w in range(4):
+            yaw = _wrap(_WALL_NORMAL_RAD[w] - alpha)
+            dup = False
+            for j in range(ny):
+                if abs(_wrap(yaw - yaws[j])) < _SAME_YAW_RAD:
+                    dup = True
+                    break
+            if not dup:
+                yaws[ny] = yaw
+                ny += 1
+    # 2. Translations under each yaw: the wall each line can be fixes one coordinate. On an axis
+    # with fewer lines the extreme returns are proposed too: an end wall seen only in a few
+    # returns (far away, or at the edge of the field of view) forms no line but still lies on
+    # its wall, and the one line there may be a pillar face.
+    per_axis = _AXIS_LINES + 2
+    cand = np.empty((ny * per_axis * per_axis, 3))
+    nc = 0
+    txs = np.empty(per_axis)
+    tys = np.empty(per_axis)
+    for yi in range(ny):
+        yaw = yaws[yi]
+        ntx = 0
+        nty = 0
+        for oi in range(k):
+            li = order[oi]
+            a = _wrap(lines[li, NORMAL_RAD] + yaw)
+            d = lines[li, OFFSET_M]
+            for w in range(4):
+                if abs(_wrap(a - _WALL_NORMAL_RAD[w])) < angle_tol:
+                    if w == START and ntx < _AXIS_LINES:
+                        txs[ntx] = d
+                        ntx += 1
+                    elif w == FAR and ntx < _AXIS_LINES:
+                        txs[ntx] = L - d
+                        ntx += 1
+                    elif w == RIGHT and nty < _AXIS_LINES:
+                        tys[nty] = d
+                        nty += 1
+                    elif w == LEFT and nty < _AXIS_LINES:
+                        tys[nty] = W - d
+                        nty += 1
+        if ntx < _AXIS_LINES or nty < _AXIS_LINES:
+            c = np.cos(yaw)
+            s = np.sin(yaw)
+            rx_min = np.inf
+            rx_max = -np.inf
+            ry_min = np.inf
+            ry_max = -np.inf
+            for i in range(px.shape[0]):
+                rx = c * px[i] - s * py[i]
+                ry = s * px[i] + c * py[i]
+                rx_min = min(rx_min, rx)
+                rx_max = max(rx_max, rx)
+                ry_min = min(ry_min, ry)
+                ry_max = max(ry_max, ry)
+            if ntx < _AXIS_LINES:
+                txs[ntx] = -rx_min
+                txs[ntx + 1] = L - rx_max
+                ntx += 2
+            if nty < _AXIS_LINES:
+                tys[nty] = -ry_min
+                tys[nty + 1] = W - ry_max
+                nty += 2
+        for a in range(ntx):
+            for b in range(nty):
+                cand[nc, 0] = yaw
+                cand[nc, 1] = txs[a]
+                cand[nc, 2] = tys[b]
+                nc += 1
+    # 3. Coarse scores; 4. refine the best few.
+    coarse = np.empty(nc)
+    stride = max(1, px.shape[0] // _COARSE_POINTS)  # ranking needs only a sample of the returns
+    for i in range(nc):
+        coarse[i] = _score(px, py, wt, cand[i, 0], cand[i, 1], cand[i, 2], L, W, coarse_tol, stride)
+    best = np.argsort(-coarse)
+    # Refine the best few distinct candidates: lines of one wall propose the same transform.
+    out = np.empty((min(_REFINE, nc), C_COLUMNS))
+    nr = 0
+    for j in range(nc):
+        i = best[j]
+        if nr == out.shape[0] or coarse[i] < _REFINE_FRACTION * coarse[best[0]]:
+            break
+        dup = False
+        for q in range(j):
+            o = best[q]
+            if (abs(_wrap(cand[i, 0] - cand[o, 0])) < _SAME_POSE_RAD and abs(cand[i, 1] - cand[o, 1]) < _SAME_POSE_M
+                    and abs(cand[i, 2] - cand[o, 2]) < _SAME_POSE_M):
+                dup = True
+                break
+        if dup:
+            continue
+        _refine(px, py, wt, cand[i, 0], cand[i, 1], cand[i, 2], L, W, coarse_tol, fine_tol, stride,
+                _STAGE1_ITERATIONS, out[nr])
+        nr += 1
+    # Full fit over every return for the distinct first-stage results that score near the best.
+    order1 = np.argsort(-out[:nr, C_SCORE])
+    final = np.empty((nr, C_COLUMNS))
+    nf = 0
+    for j in range(nr):
+        row = out[order1[j]]
+        if row[C_SCORE] < _FULL_FRACTION * out[order1[0], C_SCORE]:
+            break
+        dup = False
+        for q in range(nf):
+            if (abs(_wrap(row[C_YAW] - final[q, C_YAW])) < _SAME_POSE_RAD
+                    and abs(row[C_TX] - final[q, C_TX]) < _SAME_POSE_M
+                    and abs(row[C_TY] - final[q, C_TY]) < _SAME_POSE_M):
+                dup = True
+                break
+        if dup:
+            continue
+        _refine(px, py, wt, row[C_YAW], row[C_TX], row[C_TY], L, W, fine_tol, fine_tol, 1, _ITERATIONS,
+                final[nf])
+        nf += 1
+    return final[:nf]
+
+
+# ---------------------------------------------------------------------------------------------
+# Results and symmetry breaking
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """One refined transform: the sensor pose in the arena and the fraction of the scan it explains."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    score: float
+    inliers: int
+
+
+@dataclass(frozen=True, slots=True)
+class Fix:
+    """The outcome of localizing one scan: the sensor pose in the arena frame, or a reason.
+
+    ``cov`` is over (x_m, y_m, yaw_rad). ``candidates`` holds every distinct refined transform,
+    best score first, so a caller can see ambiguity; the chosen one is among them.
+    """
+
+    ok: bool
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    cov: FloatArray = field(compare=False)
+    candidates: tuple[Candidate, ...]
+    reason: str
+    valid_points: int = 0
+    lines: int = 0
+
+    @classmethod
+    def failed(cls, reason: str, candidates: tuple[Candidate, ...] = (), valid_points: int = 0,
+               lines: int = 0) -> Fix:
+        nan = float("nan")
+        return cls(False, nan, nan, nan, np.full((3, 3), nan), candidates, reason, valid_points, lines)
+
+
+def _wrap_py(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class Localizer:
+    """Localizes single scans against the arena map of a config (pure; holds only settings)."""
+
+    def __init__(self, config: Config) -> None:
+        self.cfg: LocalizationConfig = config.localization
+        self.arena = ArenaMap.from_config(config.arena)
+        self.lidar_forward_m = config.rover.lidar_forward_m
+        self._angle_tol_rad = math.radians(self.cfg.wall_angle_tolerance_deg)
+        self._floor = np.diag([self.cfg.fix_sigma_floor_m**2, self.cfg.fix_sigma_floor_m**2,
+                               math.radians(self.cfg.fix_sigma_floor_deg) ** 2])
+
+    def warm_up(self) -> None:
+        """Compile (or load from the numba cache) every kernel, on a noise-free scan of the map."""
+        L, W = self.arena.length_m, self.arena.width_m
+        cx, cy = 0.4 * L, 0.45 * W
+        a = (np.arange(1081, dtype=np.float64) - 540.0) * (2.0 * math.pi / 1440.0)
+        c, s = np.cos(a), np.sin(a)
+        with np.errstate(divide="ignore"):
+            rx = np.where(c > 0, (L - cx) / c, -cx / c)
+            ry = np.where(s > 0, (W - cy) / s, -cy / s)
+        self.fix(a, np.minimum(np.abs(rx), np.abs(ry)), yaw_hint_rad=0.0)
+
+    def fix_scan(self, scan: LidarScan, *, initial: bool = False, yaw_hint_rad: float | None = None) -> Fix:
+        """Localize a :class:`LidarScan` (returns whose code is not VALID are ignored)."""
+        ranges = np.asarray(scan.ranges_m, dtype=np.float64)
+        codes = np.asarray(scan.codes)
+        if ranges.ndim != 1 or codes.shape != ranges.shape:
+            return Fix.failed(f"wrong length: {ranges.shape} ranges but {codes.shape} codes")
+        ranges = np.where(codes == 0, ranges, np.nan)
+        return self.fix(scan.angles_rad, ranges, initial=initial, yaw_hint_rad=yaw_hint_rad)
+
+    def fix(self, angles_rad: npt.ArrayLike, ranges_m: npt.ArrayLike, *, initial: bool = False,
+            yaw_hint_rad: float | None = None) -> Fix:
+        """Localize one scan given as angles (increasing, sensor frame) and ranges (NaN: no return).
+
+        ``initial``: the rover is known to stand in the start zone. ``yaw_hint_rad``: the AHRS
+        (or tracker) yaw of the SENSOR in the arena frame. With neither, a fix is given only when
+        one candidate stands out.
+        """
+        try:
+            angles = np.asarray(angles_rad, dtype=np.float64)
+            ranges = np.asarray(ranges_m, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            return Fix.failed(f"not numeric: {err}")
+        if angles.ndim != 1 or ranges.ndim != 1 or angles.shape != ranges.shape:
+            return Fix.failed(f"wrong length: {angles.shape} angles but {ranges.shape} ranges")
+        if not np.isfinite(angles).all():
+            return Fix.failed("angles must be finite")
+        if angles.shape[0] > 1 and not (np.diff(angles) > 0).all():
+            return Fix.failed("angles must increase (scan order)")
+        if yaw_hint_rad is not None and not math.isfinite(yaw_hint_rad):
+            return Fix.failed(f"yaw hint must be finite (got {yaw_hint_rad})")
+        cfg = self.cfg
+        px, py, rr, start = compact_points(angles, ranges, cfg.min_range_m, cfg.max_range_m,
+                                           cfg.break_distance_m)
+        n_valid = int(px.shape[0])
+        if n_valid == 0:
+            return Fix.failed("no valid returns")
+        if n_valid < 2 * cfg.min_axis_points:
+            return Fix.failed(f"too few wall points: {n_valid} valid returns", valid_points=n_valid)
+        lines = extract_line_table(px, py, start, cfg.split_threshold_m, cfg.min_segment_points)
+        if lines.shape[0] == 0:
+            return Fix.failed("too few wall points: no line found", valid_points=n_valid)
+        L, W = self.arena.length_m, self.arena.width_m
+        table = match_table(px, py, rr, lines, L, W, self._angle_tol_rad, cfg.coarse_tolerance_m,
+                            cfg.inlier_tolerance_m)
+        return self._decide(table, float(rr.sum()), n_valid, int(lines.shape[0]), initial, yaw_hint_rad)
+
+    # -- symmetry breaking -----------------------------------------------------------------------
+
+    def _decide(self, table: FloatArray, weight_total: float, n_valid: int, n_lines: int, initial: bool,
+                yaw_hint_rad: float | None) -> Fix:
+        cfg = self.cfg
+        finite = np.isfinite(table[:, :C_COV]).all(axis=1)
+        table = table[finite]
+        kept: list[list[float]] = []
+        for r in table[np.argsort(-table[:, C_SCORE])].tolist():
+            if any(math.hypot(r[C_TX] - q[C_TX], r[C_TY] - q[C_TY]) < _SAME_POSE_M
+                   and abs(_wrap_py(r[C_YAW] - q[C_YAW])) < _SAME_POSE_RAD for q in kept):
+                continue
+            kept.append(r)
+        candidates = tuple(Candidate(r[C_TX], r[C_TY], r[C_YAW], r[C_SCORE] / weight_total, int(r[C_INLIERS]))
+                           for r in kept)
+
+        def failed(reason: str) -> Fix:
+            return Fix.failed(reason, candidates, n_valid, n_lines)
+
+        # The sensor stands inside the arena: a transform that puts it outside is no candidate.
+        inside = [(c, r) for c, r in zip(candidates, kept, strict=True)
+                  if -_OUTSIDE_M <= c.x_m <= self.arena.length_m + _OUTSIDE_M
+                  and -_OUTSIDE_M <= c.y_m <= self.arena.width_m + _OUTSIDE_M]
+        candidates = tuple(c for c, _ in inside)
+        usable = [(c, r) for c, r in inside
+                  if r[C_XIN] >= cfg.min_axis_points and r[C_YIN] >= cfg.min_axis_points
+                  and r[C_XSPAN] >= cfg.min_wall_span_m and r[C_YSPAN] >= cfg.min_wall_span_m]
+        if not usable:
+            if not inside:
+                return failed("too few wall points: no candidate transform puts the sensor in the arena")
+            r = inside[0][1]
+            return failed(f"too few wall points: best candidate has {int(r[C_XIN])} on x walls and "
+                          f"{int(r[C_YIN])} on y walls (spread over {r[C_XSPAN]:.2f} m and {r[C_YSPAN]:.2f} m), "
+                          f"need {cfg.min_axis_points} over {cfg.min_wall_span_m:g} m on each")
+        top = usable[0][0].score
+        viable = [(c, r) for c, r in usable if c.score >= cfg.viable_score_ratio * top]
+        if initial:
+            zone_end = self.arena.start_zone.x_max_m + cfg.start_zone_margin_m
+            chosen = [(c, r) for c, r in viable if self._body_x_m(c) <= zone_end]
+            if not chosen:
+                return failed("no viable candidate has the rover in the start zone")
+            if len(chosen) > 1:
+                return failed(f"ambiguous: {len(chosen)} viable candidates in the start zone")
+        elif yaw_hint_rad is not None:
+            limit = math.radians(cfg.max_yaw_hint_error_deg)
+            chosen = [(c, r) for c, r in viable if abs(_wrap_py(c.yaw_rad - yaw_hint_rad)) <= limit]
+            if not chosen:
+                return failed(f"no viable candidate within {cfg.max_yaw_hint_error_deg:g} deg of the yaw hint")
+            if len(chosen) > 1:
+                return failed(f"ambiguous: {len(chosen)} viable candidates near the yaw hint")
+        else:
+            chosen = viable
+            if len(chosen) > 1:
+                return failed(f"ambiguous: {len(chosen)} viable candidates (symmetric arena); "
+                              "give the start zone or a yaw hint")
+        c, r = chosen[0]
+        cov = np.asarray(r[C_COV:C_COV + 9], dtype=np.float64).reshape(3, 3) + self._floor
+        if not np.isfinite(cov).all() or np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0.0:
+            return failed("degenerate geometry: the walls seen do not fix the pose")
+        return Fix(True, c.x_m, c.y_m, c.yaw_rad, cov, candidates, "", n_valid, n_lines)
+
+    def _body_x_m(self, c: Candidate) -> float:
+        # The sensor sits lidar_forward_m ahead of the body origin.
+        return c.x_m - self.lidar_forward_m * math.cos(c.yaw_rad)
