@@ -1,0 +1,580 @@
+"""Flight recording: everything the daemon reads and decides, as MCAP that Foxglove opens as is.
+
+Channels (topic: schema, encoding). Foxglove's well-known schemas are protobuf
+(:mod:`marted.io.foxglove`); marted's own messages are JSON with a JSON schema, named
+``marted.<Type>`` and holding the dataclass fields with their units:
+
+=================  ======================  =========================================
+``/imu``           marted.ImuSample        json (device units: g, deg/s, device ms)
+``/gimbal``        marted.GimbalState      json
+``/attitude``      marted.Attitude         json (AHRS output)
+``/scan``          foxglove.LaserScan      protobuf (intensities = SCIP range codes)
+``/pose`` ...      foxglove.PoseInFrame    protobuf (any pose channel, e.g. localization fixes)
+``/tf``            foxglove.FrameTransform protobuf
+``/cloud``         foxglove.PointCloud     protobuf
+``/grid``          foxglove.Grid           protobuf
+``/plan`` ...      foxglove.SceneUpdate    protobuf (one LINE_STRIP)
+``/obstacles``     foxglove.SceneUpdate    protobuf (one cylinder per obstacle)
+``/drive``         marted.DriveCommand     json
+``/odometry``      marted.WheelOdometry    json
+``/state``         marted.State            json (mission state changes)
+``/log``           foxglove.Log            protobuf
+``/truth``         marted.Truth            json (simulator ground truth only)
+=================  ======================  =========================================
+
+Log times are the injected clock's time in nanoseconds (virtual time in the simulator).
+
+Crash safety: messages collect in a small chunk that is written out and flushed to the OS at
+least every ``recording.flush_ms`` (on the next write, or by :meth:`Recorder.tick` /
+:meth:`Recorder.flush_task` when the daemon is idle). After ``kill -9`` the file lacks its
+summary but every complete chunk reads with :func:`read_recording` (the streaming reader), so
+at most the last ``flush_ms`` are lost. Power loss is not covered: the page cache is not
+fsynced except when a file is closed.
+
+Files rotate by size (``rotate_mb``) and age (``rotate_s``) and live in ``recording.dir`` under
+``paths.state_dir``. A write error (disk full, removed directory) never reaches the caller: the
+recorder logs it, counts the dropped messages and tries a new file at most every 5 s.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime
+import json
+import logging
+import math
+import os
+import threading
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO, Protocol
+
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from marted.clock import Clock
+from marted.config import Config, state_path
+from marted.hal import MartedError
+from marted.io import foxglove as fx
+from marted.messages import (
+    Attitude,
+    DriveCommand,
+    GimbalState,
+    ImuSample,
+    LidarScan,
+    Obstacle,
+    OccupancyGrid,
+    PointCloud,
+    Pose2D,
+    Waypoint,
+    WheelOdometry,
+)
+
+_log = logging.getLogger(__name__)
+
+# Chunks stay small so that a crash loses little and each flush compresses quickly.
+CHUNK_BYTES = 256 * 1024
+RETRY_AFTER_ERROR_S = 5.0
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecorderError(MartedError):
+    """The recording cannot start (directory not writable, bad file)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelSchema:
+    """How one channel is encoded: the MCAP schema record and the message encoding."""
+
+    name: str
+    encoding: str  # schema encoding: "protobuf" or "jsonschema"
+    data: bytes
+    message_encoding: str  # "protobuf" or "json"
+
+
+class Sink(Protocol):
+    """Receives every encoded message (the live view is one)."""
+
+    def message(self, topic: str, schema: ChannelSchema, log_time_ns: int, data: bytes) -> None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderStats:
+    files: tuple[str, ...]
+    messages: int
+    bytes_written: int
+    dropped: int
+    last_error: str
+    sink_errors: int = 0
+
+
+def _protobuf_schema(cls: Any) -> ChannelSchema:
+    return ChannelSchema(cls.DESCRIPTOR.full_name, "protobuf",
+                         build_file_descriptor_set(cls).SerializeToString(), "protobuf")
+
+
+def _json_schema(name: str, fields: dict[str, Any], description: str) -> ChannelSchema:
+    doc = {"title": name, "description": description, "type": "object", "properties": fields}
+    return ChannelSchema(name, "jsonschema", json.dumps(doc, separators=(",", ":")).encode(), "json")
+
+
+_NUM: dict[str, Any] = {"type": ["number", "null"]}
+_VEC3: dict[str, Any] = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
+_STR: dict[str, Any] = {"type": "string"}
+
+SCHEMAS: dict[str, ChannelSchema] = {
+    **{name: _protobuf_schema(cls) for name, cls in fx.MESSAGE_CLASSES.items()},
+    "marted.ImuSample": _json_schema("marted.ImuSample", {
+        "t_s": _NUM, "device_t_ms": _NUM, "accel_g": _VEC3, "gyro_dps": _VEC3},
+        "Phidgets 1044 sample in device units; flat at rest accel_g reads (0, 0, -1)"),
+    "marted.GimbalState": _json_schema("marted.GimbalState", {
+        "t_s": _NUM, "roll_rad": _NUM, "pitch_rad": _NUM, "target_roll_rad": _NUM, "target_pitch_rad": _NUM},
+        "LIDAR mount servo angles (roll outer, pitch inner)"),
+    "marted.Attitude": _json_schema("marted.Attitude", {
+        "t_s": _NUM, "roll_rad": _NUM, "pitch_rad": _NUM, "yaw_rad": _NUM, "gyro_bias_dps": _VEC3,
+        "tilt_sigma_rad": _NUM, "still": {"type": "boolean"}},
+        "AHRS body -> arena attitude, R = Rz(yaw) Ry(pitch) Rx(roll)"),
+    "marted.DriveCommand": _json_schema("marted.DriveCommand", {
+        "t_s": _NUM, "left_m_s": _NUM, "right_m_s": _NUM}, "skid-steer wheel speed command"),
+    "marted.WheelOdometry": _json_schema("marted.WheelOdometry", {
+        "t_s": _NUM, "left_m": _NUM, "right_m": _NUM, "left_m_s": _NUM, "right_m_s": _NUM,
+        "faults": {"type": "array", "items": _STR}}, "cumulative wheel travel and speeds per side"),
+    "marted.State": _json_schema("marted.State", {"t_s": _NUM, "state": _STR, "detail": _STR},
+                                 "mission state change"),
+    "marted.Truth": _json_schema("marted.Truth", {
+        "t_s": _NUM, "x_m": _NUM, "y_m": _NUM, "yaw_rad": _NUM, "roll_rad": _NUM, "pitch_rad": _NUM},
+        "simulator ground truth of the body pose in the arena frame"),
+}
+
+
+def _finite(v: Any) -> Any:
+    """JSON has no NaN: non-finite numbers become null (the schema allows it)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, tuple | list):
+        return [_finite(x) for x in v]
+    return v
+
+
+def _json(doc: dict[str, Any]) -> bytes:
+    return json.dumps({k: _finite(v) for k, v in doc.items()}, separators=(",", ":"), allow_nan=False).encode()
+
+
+class Recorder:
+    """Writes the daemon's messages to rotating MCAP files and hands them to sinks.
+
+    Not a task: every method encodes and writes at once and returns; calls may come from the
+    event loop and from logging threads (a lock serializes them).
+    """
+
+    def __init__(self, config: Config, clock: Clock, out_dir: Path | None = None) -> None:
+        self._cfg = config.recording
+        self._clock = clock
+        self._dir = out_dir if out_dir is not None else state_path(config, self._cfg.dir)
+        self._only = frozenset(self._cfg.channels)
+        self._lock = threading.RLock()
+        self._in_write = False  # guards against a log line about the recorder recursing into it
+        self._sinks: list[Sink] = []
+        self._file: BinaryIO | None = None
+        self._writer: Writer | None = None
+        self._channel_ids: dict[str, int] = {}
+        self._schema_ids: dict[str, int] = {}
+        self._file_start_s = 0.0
+        self._last_flush_s = 0.0
+        self._retry_at_s = -math.inf
+        self._files: list[str] = []
+        self._messages = 0
+        self._bytes_closed = 0
+        self._dropped = 0
+        self._sink_errors = 0
+        self._last_error = ""
+        self._handler: RecorderLogHandler | None = None
+        self._opened = False
+        self._seq = 0
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    @property
+    def recording(self) -> bool:
+        return self._writer is not None
+
+    @property
+    def path(self) -> Path | None:
+        return Path(self._files[-1]) if self._writer is not None and self._files else None
+
+    def add_sink(self, sink: Sink) -> None:
+        self._sinks.append(sink)
+
+    def open(self) -> None:
+        """Create the directory and the first file; raises :class:`RecorderError` if impossible."""
+        with self._lock:
+            self._opened = True
+            if not self._cfg.enabled or self._writer is not None:
+                return
+            try:
+                self._dir.mkdir(parents=True, exist_ok=True)
+                self._start_file()
+            except OSError as err:
+                raise RecorderError(f"cannot record to {self._dir}: {err.strerror or err}") from err
+
+    def close(self) -> None:
+        """Write the summary of the current file and close it (idempotent)."""
+        with self._lock:
+            if self._handler is not None:
+                logging.getLogger().removeHandler(self._handler)
+                self._handler = None
+            self._opened = False
+            self._finish_file()
+
+    def __enter__(self) -> Recorder:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def stats(self) -> RecorderStats:
+        with self._lock:
+            current = self._file.tell() if self._file is not None else 0
+            return RecorderStats(tuple(self._files), self._messages, self._bytes_closed + current,
+                                 self._dropped, self._last_error, self._sink_errors)
+
+    def tick(self) -> None:
+        """Flush the open chunk if ``flush_ms`` has passed; rotate if due. Call when idle."""
+        with self._lock:
+            now = self._clock.now_s()
+            if self._writer is not None and now - self._last_flush_s >= self._cfg.flush_ms / 1000.0:
+                self._flush(now)
+            self._maybe_rotate(now)
+
+    async def flush_task(self) -> None:
+        """Run :meth:`tick` every ``flush_ms`` until cancelled (a daemon task)."""
+        period_s = self._cfg.flush_ms / 1000.0
+        while True:
+            await asyncio.sleep(period_s)
+            self.tick()
+
+    def attach_structlog(self) -> logging.Handler:
+        """Route every log line (structlog renders through stdlib logging) to ``/log``."""
+        with self._lock:
+            if self._handler is None:
+                self._handler = RecorderLogHandler(self, self._clock)
+                logging.getLogger().addHandler(self._handler)
+            return self._handler
+
+    # -- messages ----------------------------------------------------------------------------
+
+    def imu(self, s: ImuSample) -> None:
+        if self._wants("/imu"):
+            self._write("/imu", "marted.ImuSample", _json({
+                "t_s": s.t_s, "device_t_ms": s.device_t_ms, "accel_g": s.accel_g, "gyro_dps": s.gyro_dps}))
+
+    def gimbal(self, s: GimbalState) -> None:
+        if self._wants("/gimbal"):
+            self._write("/gimbal", "marted.GimbalState", _json({
+                "t_s": s.t_s, "roll_rad": s.roll_rad, "pitch_rad": s.pitch_rad,
+                "target_roll_rad": s.target_roll_rad, "target_pitch_rad": s.target_pitch_rad}))
+
+    def attitude(self, a: Attitude) -> None:
+        if self._wants("/attitude"):
+            self._write("/attitude", "marted.Attitude", _json({
+                "t_s": a.t_s, "roll_rad": a.roll_rad, "pitch_rad": a.pitch_rad, "yaw_rad": a.yaw_rad,
+                "gyro_bias_dps": a.gyro_bias_dps, "tilt_sigma_rad": a.tilt_sigma_rad, "still": a.still}))
+
+    def scan(self, s: LidarScan, frame_id: str = "lidar") -> None:
+        if self._wants("/scan"):
+            self._write("/scan", "foxglove.LaserScan", fx.laser_scan(s, frame_id).SerializeToString())
+
+    def pose(self, p: Pose2D, channel: str = "/pose") -> None:
+        if self._wants(channel):
+            self._write(channel, "foxglove.PoseInFrame", fx.pose_in_frame(p).SerializeToString())
+
+    def transform(self, t_s: float, parent: str, child: str, xyz: Sequence[float], rpy: Sequence[float]) -> None:
+        if self._wants("/tf"):
+            self._write("/tf", "foxglove.FrameTransform",
+                        fx.frame_transform(t_s, parent, child, xyz, rpy).SerializeToString())
+
+    def cloud(self, c: PointCloud) -> None:
+        if self._wants("/cloud"):
+            self._write("/cloud", "foxglove.PointCloud", fx.point_cloud(c).SerializeToString())
+
+    def grid(self, g: OccupancyGrid) -> None:
+        if self._wants("/grid"):
+            self._write("/grid", "foxglove.Grid", fx.grid(g).SerializeToString())
+
+    def plan(self, t_s: float, waypoints: Sequence[Waypoint], channel: str = "/plan") -> None:
+        if self._wants(channel):
+            self._write(channel, "foxglove.SceneUpdate",
+                        fx.plan_scene(t_s, waypoints, channel.strip("/") or "plan").SerializeToString())
+
+    def obstacles(self, t_s: float, obstacles: Sequence[Obstacle]) -> None:
+        if self._wants("/obstacles"):
+            self._write("/obstacles", "foxglove.SceneUpdate", fx.obstacles_scene(t_s, obstacles).SerializeToString())
+
+    def drive(self, c: DriveCommand) -> None:
+        if self._wants("/drive"):
+            self._write("/drive", "marted.DriveCommand",
+                        _json({"t_s": c.t_s, "left_m_s": c.left_m_s, "right_m_s": c.right_m_s}))
+
+    def odometry(self, o: WheelOdometry) -> None:
+        if self._wants("/odometry"):
+            self._write("/odometry", "marted.WheelOdometry", _json({
+                "t_s": o.t_s, "left_m": o.left_m, "right_m": o.right_m, "left_m_s": o.left_m_s,
+                "right_m_s": o.right_m_s, "faults": list(o.faults)}))
+
+    def state(self, t_s: float, state: str, detail: str = "") -> None:
+        if self._wants("/state"):
+            self._write("/state", "marted.State", _json({"t_s": t_s, "state": state, "detail": detail}))
+
+    def log(self, t_s: float, level: str, name: str, message: str) -> None:
+        if self._wants("/log"):
+            self._write("/log", "foxglove.Log", fx.log(t_s, level, name, message).SerializeToString())
+
+    def truth(self, t_s: float, x_m: float, y_m: float, yaw_rad: float, roll_rad: float, pitch_rad: float) -> None:
+        if self._wants("/truth"):
+            self._write("/truth", "marted.Truth", _json({
+                "t_s": t_s, "x_m": x_m, "y_m": y_m, "yaw_rad": yaw_rad, "roll_rad": roll_rad,
+                "pitch_rad": pitch_rad}))
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _wants(self, topic: str) -> bool:
+        # Encoding costs more than the check: skip it when nobody would see the message.
+        if self._only and topic not in self._only:
+            return False
+        return self._writer is not None or bool(self._sinks) or (self._opened and self._cfg.enabled)
+
+    def _write(self, topic: str, schema_name: str, data: bytes) -> None:
+        with self._lock:
+            if self._in_write:
+                return
+            self._in_write = True
+            try:
+                now = self._clock.now_s()
+                log_time_ns = fx.time_ns(now)
+                schema = SCHEMAS[schema_name]
+                for sink in self._sinks:
+                    try:
+                        sink.message(topic, schema, log_time_ns, data)
+                    except Exception:  # a viewer must never take the recording or the daemon down
+                        self._sink_errors += 1
+                        if self._sink_errors == 1:
+                            _log.exception("recording sink failed on %s (further failures are counted)", topic)
+                if self._writer is None:
+                    self._maybe_retry(now)
+                if self._writer is None:
+                    if self._opened and self._cfg.enabled:
+                        self._dropped += 1
+                    return
+                try:
+                    channel_id = self._channel(topic, schema)
+                    self._writer.add_message(channel_id, log_time_ns, data, log_time_ns)
+                    self._messages += 1
+                    if now - self._last_flush_s >= self._cfg.flush_ms / 1000.0:
+                        self._flush(now)
+                    self._maybe_rotate(now)
+                except OSError as err:
+                    self._dropped += 1
+                    self._fail(now, err)
+            finally:
+                self._in_write = False
+
+    def _channel(self, topic: str, schema: ChannelSchema) -> int:
+        assert self._writer is not None
+        channel_id = self._channel_ids.get(topic)
+        if channel_id is None:
+            schema_id = self._schema_ids.get(schema.name)
+            if schema_id is None:
+                schema_id = self._writer.register_schema(schema.name, schema.encoding, schema.data)
+                self._schema_ids[schema.name] = schema_id
+            channel_id = self._writer.register_channel(topic, schema.message_encoding, schema_id)
+            self._channel_ids[topic] = channel_id
+        return channel_id
+
+    def _start_file(self) -> None:
+        self._seq += 1
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+        path = self._dir / f"marted-{stamp}-{self._seq:03d}.mcap"
+        f = open(path, "wb")  # noqa: SIM115 - closed in _finish_file
+        try:
+            writer = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+            writer.start(profile="", library="marted")
+            f.flush()
+        except BaseException:
+            f.close()
+            raise
+        self._file, self._writer = f, writer
+        self._channel_ids, self._schema_ids = {}, {}
+        now = self._clock.now_s()
+        self._file_start_s = self._last_flush_s = now
+        self._files.append(str(path))
+
+    def _finish_file(self) -> None:
+        writer, f = self._writer, self._file
+        self._writer, self._file = None, None
+        if writer is None or f is None:
+            return
+        try:
+            writer.finish()  # type: ignore[no-untyped-call]
+            f.flush()
+            os.fsync(f.fileno())
+        except (OSError, ValueError) as err:
+            self._last_error = f"closing {self._files[-1]}: {err}"
+            _log.error("recording: %s", self._last_error)
+        finally:
+            with contextlib.suppress(OSError, ValueError):
+                self._bytes_closed += f.tell()
+            f.close()
+
+    def _flush(self, now: float) -> None:
+        assert self._writer is not None
+        self._writer.flush()  # type: ignore[no-untyped-call]
+        self._last_flush_s = now
+
+    def _maybe_rotate(self, now: float) -> None:
+        if self._writer is None or self._file is None:
+            return
+        too_big = self._file.tell() >= self._cfg.rotate_mb * 1e6
+        too_old = now - self._file_start_s >= self._cfg.rotate_s
+        if too_big or too_old:
+            try:
+                self._finish_file()
+                self._start_file()
+            except OSError as err:
+                self._fail(now, err)
+
+    def _fail(self, now: float, err: OSError) -> None:
+        self._last_error = f"{self._files[-1] if self._files else self._dir}: {err.strerror or err}"
+        try:
+            if self._file is not None:
+                self._file.close()
+        except OSError:
+            pass
+        self._writer, self._file = None, None
+        self._retry_at_s = now + RETRY_AFTER_ERROR_S
+        _log.error("recording stopped, retrying in %.0f s: %s", RETRY_AFTER_ERROR_S, self._last_error)
+
+    def _maybe_retry(self, now: float) -> None:
+        if not (self._opened and self._cfg.enabled) or now < self._retry_at_s:
+            return
+        try:
+            self._dir.mkdir(parents=True, exist_ok=True)
+            self._start_file()
+        except OSError as err:
+            self._fail(now, err)
+
+
+class RecorderLogHandler(logging.Handler):
+    """A stdlib handler writing each record to the recorder's ``/log`` channel."""
+
+    def __init__(self, recorder: Recorder, clock: Clock) -> None:
+        super().__init__(logging.DEBUG)
+        self._recorder = recorder
+        self._clock = clock
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            msg = record.msg
+            if isinstance(msg, dict):
+                # structlog's event dict (ProcessorFormatter.wrap_for_formatter).
+                event = str(msg.get("event", ""))
+                extra = " ".join(f"{k}={v}" for k, v in msg.items()
+                                 if k not in ("event", "level", "logger", "timestamp") and not k.startswith("_"))
+                text = f"{event} {extra}".strip()
+            else:
+                text = record.getMessage()
+            self._recorder.log(self._clock.now_s(), record.levelname, record.name, text)
+        except Exception:  # a log line must never take the daemon down
+            self.handleError(record)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading back
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class RecordedMessage:
+    topic: str
+    schema_name: str
+    log_time_ns: int
+    data: bytes
+
+    def decode(self) -> Any:
+        """The protobuf message or the JSON document."""
+        schema = SCHEMAS.get(self.schema_name)
+        if schema is not None and schema.message_encoding == "json":
+            return json.loads(self.data)
+        return _decoder(self.schema_name)(self.data)
+
+
+_DECODERS: dict[str, Any] = {}
+
+
+def _decoder(schema_name: str) -> Any:
+    dec = _DECODERS.get(schema_name)
+    if dec is None:
+        from mcap.records import Schema
+
+        schema = SCHEMAS.get(schema_name)
+        if schema is None or schema.encoding != "protobuf":
+            raise ValueError(f"no decoder for schema {schema_name!r}")
+        dec = DecoderFactory().decoder_for("protobuf", Schema(id=1, name=schema.name, encoding="protobuf",
+                                                              data=schema.data))
+        _DECODERS[schema_name] = dec
+    return dec
+
+
+@dataclass(frozen=True, slots=True)
+class Recording:
+    messages: tuple[RecordedMessage, ...]
+    complete: bool  # False: the file ends early (crash) and was read up to its last whole chunk
+    error: str = ""
+
+    def topic(self, name: str) -> list[RecordedMessage]:
+        return [m for m in self.messages if m.topic == name]
+
+    @property
+    def topics(self) -> dict[str, str]:
+        return {m.topic: m.schema_name for m in self.messages}
+
+
+def iter_records(stream: BinaryIO) -> Iterator[RecordedMessage]:
+    """Messages of an MCAP stream in file order; stops quietly at a truncated end."""
+    from mcap.records import Channel, Message, Schema
+
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+    for record in StreamReader(stream).records:
+        if isinstance(record, Schema):
+            schemas[record.id] = record.name
+        elif isinstance(record, Channel):
+            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+        elif isinstance(record, Message) and record.channel_id in channels:
+            topic, schema_name = channels[record.channel_id]
+            yield RecordedMessage(topic, schema_name, record.log_time, bytes(record.data))
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Every readable message of a file, whether it was closed or cut off by a crash."""
+    out: list[RecordedMessage] = []
+    try:
+        f = open(path, "rb")  # noqa: SIM115 - closed below, after the reader is done with it
+    except OSError as err:
+        raise RecorderError(f"cannot read {path}: {err.strerror or err}") from err
+    with f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise RecorderError(f"{path} is not an MCAP file")
+        f.seek(0)
+        try:
+            for m in iter_records(f):
+                out.append(m)
+        # A file cut off by a crash ends mid-record or mid-chunk (EndOfFile, struct, zstd and lz4
+        # errors share no base class): everything before that point stands.
+        except Exception as err:
+            return Recording(tuple(out), complete=False, error=f"{type(err).__name__}: {err}")
+    return Recording(tuple(out), complete=True)

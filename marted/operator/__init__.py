@@ -1,0 +1,1 @@
+"""The command-center link: authenticated commands in, compact telemetry out, over UDP."""
