@@ -1,0 +1,483 @@
+"""The AHRS as pure step functions: ``(state, sample, dt) -> state``, no I/O (thesis section 2.3.1).
+
+Two modes share one state type:
+
+* **thesis**: the gravity vector averaged in the zeroing window gives roll and pitch
+  (eqs. 13-15), the initial DCM (eqs. 16-19), then every gyro sample rotates it (Rodrigues,
+  eqs. 20-22) with nothing to stop the drift; angles per eqs. (24)-(26). It reproduces the
+  thesis' failure: the error passes 1.07 deg within minutes.
+* **fused** (default): the same propagation with the gyro bias subtracted, plus two scalar
+  two-state Kalman filters (angle error, gyro bias): one shared by the two horizontal axes and
+  corrected by the gravity direction, one for yaw corrected only by an external heading
+  (:func:`correct_yaw`). Whenever the rover is still the gyro reading *is* the bias, so all
+  three biases are tracked; while driving, the gravity reference is down-weighted and gated
+  against linear accelerations.
+
+Tuning of the fused gate (``[attitude]`` in config): a driving rover's accelerations last about
+``drive_accel_corr_s`` and are rejected when the innovation leaves ``accel_gate`` sigmas of
+``drive_accel_sigma_g`` (1 mg). That tight gate suits the simulated 1044, whose accelerometer
+has only white noise; on the rover, chassis vibration raises the floor and
+``drive_accel_sigma_g`` must be set from a recording (``marted attitude`` on a logged drive).
+
+Mapping to the thesis' conventions. Our attitude is the rotation body -> arena,
+``R = Rz(yaw) Ry(pitch) Rx(roll)`` (:mod:`marted.messages`). The thesis' eqs. (16)-(17) are
+the transposes of our ``Ry(pitch)`` and ``Rx(roll)``, so its DCM of eqs. (19) and (23) is
+``R^T`` (arena -> body): ``DCM_ij = R_ji``. Eq. (20) right-multiplies by the body-rate
+increment, which is the update of a body -> arena matrix, so we apply it to ``R``
+(``R(t1) = R(t0) Exp(B)``) and read eqs. (24)-(26) through the transpose:
+``pitch = asin(-R_31)``, ``yaw`` from ``R_21``, ``roll`` from ``R_32`` (see
+:func:`marted.attitude.rotation.to_euler`). The Phidget accelerometer reports the gravity
+direction, which in our body frame is ``(sin p, -cos p sin r, -cos p cos r)``: eq. (15)
+``pitch = asin(X)`` holds as written and eq. (14) becomes ``roll = asin(-Y)`` (the thesis
+omits the ``cos(pitch)`` factor; thesis mode keeps that approximation, fused mode does not).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+from marted.attitude import rotation as rot
+from marted.attitude.rotation import Mat3, Vec3
+from marted.messages import Attitude, ImuSample
+
+if TYPE_CHECKING:
+    from marted.config import AttitudeConfig
+
+Mode = Literal["fused", "thesis"]
+
+_DEG = math.pi / 180.0
+G0_M_S2 = 9.80665
+# Plausibility limits of a 1044 sample: the backup gyro range and twice the backup accel range.
+_GYRO_LIMIT_DPS = 2000.0
+_ACCEL_LIMIT_G = 16.0
+# The gravity reference is not used at all outside this specific-force band (impacts, free fall).
+_ACCEL_NORM_BAND_G = (0.7, 1.3)
+# Weight of the specific-force norm's deviation from 1 g (bumps heave the body vertically; a
+# norm off by d g comes with accelerations of that order in other directions too).
+_NORM_TO_HORIZONTAL = 10.0
+# The stillness detector compares each accel sample with a running mean of this time constant.
+_STILL_MEAN_TAU_S = 0.25
+# A still sample teaches the bias only after this many quiet samples followed it (16 ms each).
+_BIAS_CONFIRM_SAMPLES = 16
+# How much more a turn's centripetal bound weighs than a passing acceleration.
+_CENTRIPETAL_WEIGHT = 2.0
+# A floor under the gravity-window variance: accelerometer misalignment that averaging cannot remove.
+_TILT_FLOOR_RAD = 0.01 * _DEG
+
+
+@dataclass(frozen=True, slots=True)
+class AhrsParams:
+    """Everything the step functions need, in SI units (built once from config)."""
+
+    mode: Mode = "fused"
+    dt_min_s: float = 0.001
+    dt_max_s: float = 0.100
+    nominal_dt_s: float = 0.016
+    still_gyro_rad_s: float = 0.6 * _DEG
+    still_rate_mean_rad_s: float = 0.1 * _DEG
+    still_accel_g: float = 0.01
+    still_min_s: float = 0.5
+    gyro_noise_rad_s: float = 0.095 * _DEG
+    bias_walk_rad_s: float = 0.0042 * _DEG  # per sqrt(s)
+    bias_init_rad_s: float = 0.05 * _DEG
+    accel_noise_g: float = 280e-6
+    still_accel_sigma_g: float = 0.002
+    drive_accel_sigma_g: float = 0.001
+    accel_gate: float = 2.0
+    centripetal_speed_m_s: float = 0.4
+    drive_accel_corr_s: float = 0.1
+
+    @classmethod
+    def from_config(cls, cfg: AttitudeConfig, data_interval_ms: float, mode: Mode | None = None,
+                    max_speed_m_s: float = 0.4) -> AhrsParams:
+        return cls(
+            mode=cfg.mode if mode is None else mode,
+            dt_min_s=cfg.dt_min_ms / 1000.0,
+            dt_max_s=cfg.dt_max_ms / 1000.0,
+            nominal_dt_s=data_interval_ms / 1000.0,
+            still_gyro_rad_s=cfg.still_gyro_dps * _DEG,
+            still_rate_mean_rad_s=cfg.still_rate_mean_dps * _DEG,
+            still_accel_g=cfg.still_accel_g,
+            still_min_s=cfg.still_min_s,
+            gyro_noise_rad_s=cfg.gyro_noise_dps * _DEG,
+            bias_walk_rad_s=cfg.gyro_bias_walk_dps * _DEG,
+            bias_init_rad_s=cfg.gyro_bias_init_dps * _DEG,
+            accel_noise_g=cfg.accel_noise_g,
+            still_accel_sigma_g=cfg.still_accel_sigma_g,
+            drive_accel_sigma_g=cfg.drive_accel_sigma_g,
+            accel_gate=cfg.accel_gate,
+            drive_accel_corr_s=cfg.drive_accel_corr_s,
+            centripetal_speed_m_s=max_speed_m_s,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class AhrsState:
+    """Attitude, gyro bias and their uncertainty. ``reason`` says why the last step was not clean."""
+
+    r: Mat3  # body -> arena
+    bias_rad_s: Vec3  # body axes; subtracted from the gyro
+    # Two-state (angle, bias) covariance of each horizontal axis (rad^2, rad^2/s, rad^2/s^2).
+    p_tilt: float
+    p_tilt_bias: float
+    p_bias: float
+    # The same for yaw and the z-axis bias.
+    p_yaw: float
+    p_yaw_bias: float
+    p_bias_z: float
+    last_device_t_ms: float | None
+    accel_mean_g: Vec3  # running mean for the stillness test
+    still_s: float  # how long the samples have been quiet
+    rate_rad_s: Vec3 = (0.0, 0.0, 0.0)  # last bias-corrected body rate
+    rate_mean_rad_s: Vec3 = (0.0, 0.0, 0.0)  # its running mean, for the stillness test
+    # Raw gyro readings (rad/s) of the current quiet streak not yet confirmed as still.
+    pending_rad_s: tuple[Vec3, ...] = ()
+    samples: int = 0
+    rejected: int = 0
+    clamped: int = 0
+    reason: str = ""
+
+    @property
+    def roll_pitch_yaw_rad(self) -> tuple[float, float, float]:
+        return rot.to_euler(self.r)
+
+    @property
+    def tilt_sigma_rad(self) -> float:
+        return math.sqrt(self.p_tilt)
+
+    @property
+    def yaw_sigma_rad(self) -> float:
+        return math.sqrt(self.p_yaw)
+
+
+def gravity_roll_pitch(gravity_g: Vec3, mode: Mode = "fused") -> tuple[float, float]:
+    """(roll, pitch) of a still body from its gravity reading (Phidget signs: flat is (0, 0, -1)).
+
+    thesis: eqs. (13)-(15) on the unit gravity vector, mapped to our signs (module docstring).
+    fused: the exact inverse of ``g_body = (sin p, -cos p sin r, -cos p cos r)``.
+    """
+    gx, gy, gz = gravity_g
+    n = math.sqrt(gx * gx + gy * gy + gz * gz)
+    if not math.isfinite(n) or n < 1e-6:
+        raise ValueError(f"gravity vector {gravity_g!r} has no direction")
+    x, y, z = gx / n, gy / n, gz / n  # eq. (13)
+    if mode == "thesis":
+        return math.asin(max(-1.0, min(1.0, -y))), math.asin(max(-1.0, min(1.0, x)))  # eqs. (14), (15)
+    return math.atan2(-y, -z), math.atan2(x, math.sqrt(y * y + z * z))
+
+
+def initial_state(
+    params: AhrsParams,
+    gravity_g: Vec3,
+    gyro_mean_dps: Vec3 = (0.0, 0.0, 0.0),
+    window_samples: int = 1,
+    window_s: float = 0.0,
+    yaw_rad: float = 0.0,
+    device_t_ms: float | None = None,
+) -> AhrsState:
+    """The state at the end of a still zeroing window.
+
+    thesis: DCM from eqs. (16)-(19) (as ``R = Ry(pitch) Rx(roll)``, yaw unknown so identity:
+    eq. 18); the gyro is trusted as zeroed by the device. fused: exact roll/pitch and the
+    window's mean gyro reading as the initial bias estimate.
+    """
+    roll, pitch = gravity_roll_pitch(gravity_g, params.mode)
+    r = rot.mul(rot.rot_z(yaw_rad), rot.mul(rot.rot_y(pitch), rot.rot_x(roll)))  # eq. (19), transposed
+    n = max(1, window_samples)
+    p_tilt = (params.accel_noise_g * params.accel_noise_g) / n + _TILT_FLOOR_RAD * _TILT_FLOOR_RAD
+    if params.mode == "thesis":
+        bias: Vec3 = (0.0, 0.0, 0.0)
+        p_bias = params.bias_init_rad_s * params.bias_init_rad_s
+    else:
+        bias = (gyro_mean_dps[0] * _DEG, gyro_mean_dps[1] * _DEG, gyro_mean_dps[2] * _DEG)
+        p_bias = (params.gyro_noise_rad_s ** 2) / n + params.bias_walk_rad_s ** 2 * max(window_s, 1.0)
+    for v in (*bias, p_tilt, p_bias, yaw_rad):
+        if not math.isfinite(v):
+            raise ValueError("initial state must be finite (gyro mean, yaw)")
+    return AhrsState(
+        r=r, bias_rad_s=bias,
+        p_tilt=p_tilt, p_tilt_bias=0.0, p_bias=p_bias,
+        p_yaw=0.0, p_yaw_bias=0.0, p_bias_z=p_bias,
+        last_device_t_ms=device_t_ms,
+        accel_mean_g=(float(gravity_g[0]), float(gravity_g[1]), float(gravity_g[2])),
+        still_s=0.0,
+    )
+
+
+def check_sample(sample: ImuSample) -> str:
+    """Why ``sample`` cannot be used ('' when it can): NaN, infinity or an impossible value."""
+    ax, ay, az = sample.accel_g
+    gx, gy, gz = sample.gyro_dps
+    t = sample.device_t_ms
+    # One comparison chain rejects NaN too (every comparison with NaN is false).
+    if not (-_ACCEL_LIMIT_G <= ax <= _ACCEL_LIMIT_G and -_ACCEL_LIMIT_G <= ay <= _ACCEL_LIMIT_G
+            and -_ACCEL_LIMIT_G <= az <= _ACCEL_LIMIT_G):
+        return f"accel {sample.accel_g!r} g is not finite or beyond +-{_ACCEL_LIMIT_G:g} g"
+    if not (-_GYRO_LIMIT_DPS <= gx <= _GYRO_LIMIT_DPS and -_GYRO_LIMIT_DPS <= gy <= _GYRO_LIMIT_DPS
+            and -_GYRO_LIMIT_DPS <= gz <= _GYRO_LIMIT_DPS):
+        return f"gyro {sample.gyro_dps!r} deg/s is not finite or beyond +-{_GYRO_LIMIT_DPS:g} deg/s"
+    if not math.isfinite(t):
+        return f"device timestamp {t!r} ms is not finite"
+    if ax * ax + ay * ay + az * az < 1e-6:
+        return "accel reads zero: no gravity direction"
+    return ""
+
+
+def sample_dt(last_device_t_ms: float | None, device_t_ms: float, params: AhrsParams) -> tuple[float, str]:
+    """dt (s) between device timestamps, clamped to [dt_min, dt_max] like PX4, and why it was clamped."""
+    if last_device_t_ms is None:
+        return params.nominal_dt_s, ""
+    dt_s = (device_t_ms - last_device_t_ms) / 1000.0
+    if dt_s < params.dt_min_s:
+        what = "repeats" if dt_s == 0.0 else f"went back {-dt_s * 1000.0:g} ms"
+        return params.dt_min_s, f"timestamp {what}; dt clamped to {params.dt_min_s * 1000.0:g} ms"
+    if dt_s > params.dt_max_s:
+        return params.dt_max_s, (f"timestamp jumped {dt_s * 1000.0:g} ms; "
+                                 f"dt clamped to {params.dt_max_s * 1000.0:g} ms")
+    return dt_s, ""
+
+
+def _rejected(state: AhrsState, reason: str) -> AhrsState:
+    return AhrsState(
+        state.r, state.bias_rad_s, state.p_tilt, state.p_tilt_bias, state.p_bias,
+        state.p_yaw, state.p_yaw_bias, state.p_bias_z, state.last_device_t_ms,
+        state.accel_mean_g, state.still_s, state.rate_rad_s, state.rate_mean_rad_s,
+        state.pending_rad_s, state.samples, state.rejected + 1, state.clamped, reason,
+    )
+
+
+def step(state: AhrsState, sample: ImuSample, dt_s: float, params: AhrsParams) -> AhrsState:
+    """One sample integrated over ``dt_s`` (already clamped); a bad sample leaves the estimate alone."""
+    reason = check_sample(sample)
+    if not reason and not (params.dt_min_s * 0.999 <= dt_s <= params.dt_max_s * 1.001):
+        reason = f"dt {dt_s!r} s is outside [{params.dt_min_s:g}, {params.dt_max_s:g}] s"
+    if reason:
+        return _rejected(state, reason)
+    if params.mode == "thesis":
+        return _step_thesis(state, sample, dt_s, params)
+    return _step_fused(state, sample, dt_s, params)
+
+
+def update(state: AhrsState, sample: ImuSample, params: AhrsParams) -> AhrsState:
+    """The sample's dt from the device timestamps (clamped, with the reason kept), then :func:`step`.
+
+    A rejected sample does not move ``last_device_t_ms``: the next good sample then spans the
+    gap, so no interval of motion is dropped.
+    """
+    reason = check_sample(sample)
+    if reason:
+        return _rejected(state, reason)
+    dt_s, dt_reason = sample_dt(state.last_device_t_ms, sample.device_t_ms, params)
+    new = step(state, sample, dt_s, params)
+    if dt_reason:
+        return AhrsState(
+            new.r, new.bias_rad_s, new.p_tilt, new.p_tilt_bias, new.p_bias,
+            new.p_yaw, new.p_yaw_bias, new.p_bias_z, new.last_device_t_ms,
+            new.accel_mean_g, new.still_s, new.rate_rad_s, new.rate_mean_rad_s,
+            new.pending_rad_s, new.samples, new.rejected, new.clamped + 1, dt_reason,
+        )
+    return new
+
+
+def _step_thesis(state: AhrsState, sample: ImuSample, dt_s: float, params: AhrsParams) -> AhrsState:
+    gx, gy, gz = sample.gyro_dps
+    wx, wy, wz = gx * _DEG, gy * _DEG, gz * _DEG
+    # eqs. (20)-(22); the product's rounding is repaired every step.
+    r = rot.orthonormalize(rot.mul(state.r, rot.rodrigues(wx * dt_s, wy * dt_s, wz * dt_s)))
+    # No correction ever: the covariance only grows (what the mission's recalibration stops watch).
+    q_angle = (params.gyro_noise_rad_s * dt_s) ** 2
+    q_bias = params.bias_walk_rad_s * params.bias_walk_rad_s * dt_s
+    p11, p12, p22 = state.p_tilt, state.p_tilt_bias, state.p_bias
+    p11 = p11 - 2.0 * dt_s * p12 + dt_s * dt_s * p22 + q_angle
+    p12 = p12 - dt_s * p22
+    p22 = p22 + q_bias
+    y11, y12, y22 = state.p_yaw, state.p_yaw_bias, state.p_bias_z
+    y11 = y11 - 2.0 * dt_s * y12 + dt_s * dt_s * y22 + q_angle
+    y12 = y12 - dt_s * y22
+    y22 = y22 + q_bias
+    return AhrsState(
+        r, state.bias_rad_s, p11, p12, p22, y11, y12, y22, sample.device_t_ms,
+        sample.accel_g, 0.0, (wx, wy, wz), state.rate_mean_rad_s, (),
+        state.samples + 1, state.rejected, state.clamped, "",
+    )
+
+
+def _step_fused(state: AhrsState, sample: ImuSample, dt_s: float, p: AhrsParams) -> AhrsState:
+    bx, by, bz = state.bias_rad_s
+    gx, gy, gz = sample.gyro_dps
+    wx, wy, wz = gx * _DEG - bx, gy * _DEG - by, gz * _DEG - bz
+    tx, ty, tz = wx * dt_s, wy * dt_s, wz * dt_s
+    inc = rot.rodrigues(tx, ty, tz)  # eqs. (20)-(22)
+    # Only the predicted third row is needed before the correction: R_31..R_33 of R(t0) Exp(B).
+    a6, a7, a8 = state.r[6], state.r[7], state.r[8]
+    r6 = a6 * inc[0] + a7 * inc[3] + a8 * inc[6]
+    r7 = a6 * inc[1] + a7 * inc[4] + a8 * inc[7]
+    r8 = a6 * inc[2] + a7 * inc[5] + a8 * inc[8]
+
+    # Predict both two-state filters: angle' = gyro - bias, bias a random walk.
+    q_angle = (p.gyro_noise_rad_s * dt_s) ** 2
+    q_bias = p.bias_walk_rad_s * p.bias_walk_rad_s * dt_s
+    p11, p12, p22 = state.p_tilt, state.p_tilt_bias, state.p_bias
+    p11 = p11 - 2.0 * dt_s * p12 + dt_s * dt_s * p22 + q_angle
+    p12 = p12 - dt_s * p22
+    p22 = p22 + q_bias
+    y11, y12, y22 = state.p_yaw, state.p_yaw_bias, state.p_bias_z
+    y11 = y11 - 2.0 * dt_s * y12 + dt_s * dt_s * y22 + q_angle
+    y12 = y12 - dt_s * y22
+    y22 = y22 + q_bias
+
+    # The gravity innovation: the small body-frame rotation that turns the predicted gravity
+    # direction R^T (0, 0, -1) onto the measured one.
+    ax, ay, az = sample.accel_g
+    n2 = ax * ax + ay * ay + az * az
+    lo, hi = _ACCEL_NORM_BAND_G
+    in_band = lo * lo < n2 < hi * hi
+    ex = ey = ez = e2 = n = 0.0
+    if in_band:
+        n = math.sqrt(n2)
+        ux, uy, uz = ax / n, ay / n, az / n
+        px, py, pz = -r6, -r7, -r8
+        ex, ey, ez = uy * pz - uz * py, uz * px - ux * pz, ux * py - uy * px
+        e2 = 0.5 * (ex * ex + ey * ey + ez * ez)  # per-axis innovation power
+    still_sig = p.still_accel_sigma_g if p.still_accel_sigma_g > p.accel_noise_g else p.accel_noise_g
+
+    # Stillness: no rotation beyond noise, an accel steady against its running mean and
+    # consistent with the predicted gravity (the slow tail of a deceleration passes the first
+    # two tests), for a while.
+    mx, my, mz = state.accel_mean_g
+    dx, dy, dz = ax - mx, ay - my, az - mz
+    alpha = dt_s / _STILL_MEAN_TAU_S
+    alpha = 1.0 if alpha > 1.0 else alpha
+    accel_mean: Vec3 = (mx + alpha * dx, my + alpha * dy, mz + alpha * dz)
+    # The mean rate catches a turn or bump starting slowly, long before one sample passes the
+    # per-sample limit; bias tracking on such a sample would learn the motion as bias. Its
+    # limit widens by three sigma of the bias estimate, so an uncertain bias still gets learnt.
+    ox, oy, oz = state.rate_mean_rad_s
+    ox, oy, oz = ox + alpha * (wx - ox), oy + alpha * (wy - oy), oz + alpha * (wz - oz)
+    mean_limit2 = p.still_rate_mean_rad_s * p.still_rate_mean_rad_s + 9.0 * (2.0 * p22 + y22)
+    quiet = (wx * wx + wy * wy + wz * wz < p.still_gyro_rad_s * p.still_gyro_rad_s
+             and ox * ox + oy * oy + oz * oz < mean_limit2
+             and dx * dx + dy * dy + dz * dz < p.still_accel_g * p.still_accel_g
+             and in_band and e2 < p.accel_gate * p.accel_gate * (p11 + still_sig * still_sig))
+    still_s = state.still_s + dt_s if quiet else 0.0
+    still = still_s >= p.still_min_s
+
+    # Bias learning runs a quarter second behind: a reading counts once the samples after it
+    # stayed quiet too, so the first, still small rates of a turn that is starting are never
+    # learnt as bias.
+    confirmed: Vec3 | None = None
+    if quiet:
+        pending = (*state.pending_rad_s, (gx * _DEG, gy * _DEG, gz * _DEG))
+        if len(pending) > _BIAS_CONFIRM_SAMPLES:
+            confirmed, pending = pending[0], pending[1:]
+    else:
+        pending = ()
+
+    cx = cy = cz = 0.0  # correction rotation (body frame, rad)
+    if still and confirmed is not None:
+        # The true rate was zero: the gyro reading measures the bias directly (H = [0, 1]).
+        qx, qy, qz = confirmed[0] - bx, confirmed[1] - by, confirmed[2] - bz
+        s_b = p22 + p.gyro_noise_rad_s * p.gyro_noise_rad_s
+        k_angle, k_bias = p12 / s_b, p22 / s_b
+        bx, by = bx + k_bias * qx, by + k_bias * qy
+        cx, cy = k_angle * qx, k_angle * qy
+        p11, p12, p22 = p11 - k_angle * p12, p12 - k_angle * p22, p22 - k_bias * p22
+        s_z = y22 + p.gyro_noise_rad_s * p.gyro_noise_rad_s
+        k_bz = y22 / s_z
+        bz = bz + k_bz * qz
+        # The heading is left alone (a consider-state update): its error is correlated with
+        # the z-bias error, but after minutes without a heading fix that link is too loose for
+        # one sample to turn the yaw by degrees. Headings come from correct_yaw.
+        y12, y22 = (1.0 - k_bz) * y12, (1.0 - k_bz) * y22
+
+    if in_band:
+        if still:
+            s_a = s_x = p11 + still_sig * still_sig
+        else:
+            r_drive = p.drive_accel_sigma_g * p.drive_accel_sigma_g
+            s_gate = p11 + r_drive
+            # Driving accelerations are not white: they last about drive_accel_corr_s, so one
+            # sample carries only dt / corr of an independent measurement's information.
+            corr = p.drive_accel_corr_s / dt_s
+            s_a = p11 + r_drive * (corr if corr > 1.0 else 1.0)
+            gate2 = p.accel_gate * p.accel_gate
+            if e2 > gate2 * s_gate:
+                # Acceleration rejection: an innovation the gyro-propagated tilt cannot explain
+                # is linear acceleration (speeding up, braking, bumps). Its weight falls with the
+                # square of the excess, so large ones have almost no pull; a real tilt error
+                # that large widens the gate as the covariance grows, and the next stop
+                # corrects it.
+                excess = e2 / (gate2 * s_gate)
+                s_a = s_a * excess * excess
+            # Accelerations the gate cannot see also lower the weight (not the gate): a norm
+            # off 1 g betrays some of them.
+            d = _NORM_TO_HORIZONTAL * (n - 1.0)
+            s_a = s_a + d * d
+            # A turn at body rate w_z carries up to v_max * w_z of centripetal acceleration along
+            # body y (the IMU cannot see v; the rover's top speed bounds it). It lasts the whole
+            # arc, so it weighs like drive_accel_corr_s of correlated error, and it only tilts
+            # the reading about body x: roll loses weight in turns, pitch keeps it.
+            c = p.centripetal_speed_m_s * wz / G0_M_S2
+            s_x = s_a + c * c * (corr if corr > 1.0 else 1.0) * _CENTRIPETAL_WEIGHT
+        k_x, k_angle, k_bias = p11 / s_x, p11 / s_a, p12 / s_a
+        k_bias_x = p12 / s_x
+        cx, cy, cz = cx + k_x * ex, cy + k_angle * ey, cz + k_angle * ez
+        bx, by = bx + k_bias_x * ex, by + k_bias * ey
+        # One covariance serves both axes: update it with the mean gain.
+        k_angle = 0.5 * (k_x + k_angle)
+        k_bias = 0.5 * (k_bias_x + k_bias)
+        p22 = p22 - k_bias * p12
+        p11, p12 = p11 - k_angle * p11, p12 - k_angle * p12
+
+    if cx != 0.0 or cy != 0.0 or cz != 0.0:
+        # Exp(B) Exp(c) = Exp(B + c) up to B x c / 2: below 1e-6 rad for a 40 deg/s sample.
+        inc = rot.rodrigues(tx + cx, ty + cy, tz + cz)
+    r = rot.orthonormalize(rot.mul(state.r, inc))
+    return AhrsState(
+        r, (bx, by, bz), p11, p12, p22, y11, y12, y22, sample.device_t_ms,
+        accel_mean, still_s, (gx * _DEG - bx, gy * _DEG - by, gz * _DEG - bz), (ox, oy, oz), pending,
+        state.samples + 1, state.rejected, state.clamped, "",
+    )
+
+
+def correct_yaw(state: AhrsState, yaw_rad: float, weight: float) -> AhrsState:
+    """Pull the heading toward an external one (LIDAR localization) by ``weight`` in [0, 1].
+
+    ``weight`` acts as the Kalman gain of the yaw filter; the z-axis gyro bias moves with it
+    through the yaw/bias covariance, so a stream of headings also stops the yaw drift.
+    """
+    if not math.isfinite(yaw_rad):
+        raise ValueError(f"external yaw must be finite (got {yaw_rad!r})")
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"yaw weight must be in [0, 1] (got {weight!r})")
+    _, _, yaw_est = rot.to_euler(state.r)
+    innov = rot.wrap_pi(yaw_rad - yaw_est)
+    k_yaw = weight
+    k_bz = weight * state.p_yaw_bias / state.p_yaw if state.p_yaw > 0.0 else 0.0
+    # Rotate about the arena z axis: roll and pitch stay untouched.
+    r = rot.orthonormalize(rot.mul(rot.rot_z(k_yaw * innov), state.r))
+    bx, by, bz = state.bias_rad_s
+    # k_bz is negative (angle and bias errors anti-correlate): a heading behind the truth means
+    # the bias was over-estimated.
+    bz = bz + k_bz * innov
+    y11 = (1.0 - k_yaw) * state.p_yaw
+    y12 = (1.0 - k_yaw) * state.p_yaw_bias
+    y22 = max(state.p_bias_z - k_bz * state.p_yaw_bias, 0.0)
+    return AhrsState(
+        r, (bx, by, bz), state.p_tilt, state.p_tilt_bias, state.p_bias, y11, y12, y22,
+        state.last_device_t_ms, state.accel_mean_g, state.still_s, state.rate_rad_s,
+        state.rate_mean_rad_s, state.pending_rad_s, state.samples, state.rejected, state.clamped, "",
+    )
+
+
+def to_attitude(state: AhrsState, t_s: float, params: AhrsParams) -> Attitude:
+    roll, pitch, yaw = rot.to_euler(state.r)
+    bx, by, bz = state.bias_rad_s
+    return Attitude(
+        t_s=t_s, roll_rad=roll, pitch_rad=pitch, yaw_rad=yaw,
+        gyro_bias_dps=(bx / _DEG, by / _DEG, bz / _DEG),
+        tilt_sigma_rad=math.sqrt(state.p_tilt),
+        still=params.mode == "fused" and state.still_s >= params.still_min_s,
+    )
