@@ -73,13 +73,15 @@ class ArenaConfig(Section):
 
 
 class RoverConfig(Section):
-    length_m: Pos = 1.10
-    width_m: Pos = 0.70
-    track_m: Pos = 0.60  # distance between left and right wheel contact lines
-    wheelbase_m: Pos = 0.80  # front to rear axle
+    # Within the RMC envelope (1.5 m x 0.75 m) and small enough to turn in place inside the
+    # 1.5 m starting zone: the half-diagonal (0.54 m) plus margins fits twice in 1.5 m.
+    length_m: Pos = 0.90
+    width_m: Pos = 0.60
+    track_m: Pos = 0.50  # distance between left and right wheel contact lines
+    wheelbase_m: Pos = 0.65  # front to rear axle
     wheel_clearance_m: Pos = 0.10  # ground to belly; deeper craters and taller rocks collide
     # LIDAR gimbal base in the body frame (body origin on the ground, midway between wheels).
-    lidar_forward_m: float = 0.40
+    lidar_forward_m: float = 0.35
     lidar_height_m: Pos = 0.35
     max_speed_m_s: Pos = 0.40
     max_accel_m_s2: Pos = 0.8
@@ -217,7 +219,7 @@ class AttitudeConfig(Section):
     still_accel_sigma_g: Pos = 0.002
     drive_accel_sigma_g: Pos = 0.001
     drive_accel_corr_s: Pos = 0.1  # how long driving accelerations last (their correlation time)
-    accel_gate: Annotated[float, Field(ge=1.0, le=10.0)] = 3.0
+    accel_gate: Annotated[float, Field(ge=1.0, le=10.0)] = 2.0
 
 
 class SassConfig(Section):
@@ -261,6 +263,7 @@ class LocalizationConfig(Section):
     odometry_sigma_m_sqrt_m: NonNeg = 0.05
     lateral_sigma_m_sqrt_m: NonNeg = 0.03
     wheel_yaw_sigma_frac: NonNeg = 0.3  # skid-steer wheel yaw is poor: fraction of the turn
+    gyro_yaw_sigma_frac: NonNeg = 0.02  # the AHRS yaw increment, when the daemon supplies it
     ahrs_yaw_sigma_deg: Pos = 0.5
     ahrs_offset_walk_deg_sqrt_s: NonNeg = 0.02  # AHRS heading drift against the arena
     ahrs_offset_sigma_deg: NonNeg = 2.0  # initial uncertainty of that offset
@@ -292,9 +295,9 @@ class PerceptionConfig(Section):
     wall_margin_m: NonNeg = 0.10
     # Default pipeline: height above / depth below the fitted ground that marks a cell.
     rock_min_height_m: Annotated[float, Field(gt=0, le=0.5)] = 0.045
-    crater_min_depth_m: Annotated[float, Field(gt=0, le=0.5)] = 0.03
-    ground_block_m: Annotated[float, Field(gt=0, le=1.0)] = 0.20
-    ground_window_m: Annotated[float, Field(gt=0, le=5.0)] = 1.0
+    crater_min_depth_m: Annotated[float, Field(gt=0, le=0.5)] = 0.025
+    ground_block_m: Annotated[float, Field(gt=0, le=1.0)] = 0.10
+    ground_window_m: Annotated[float, Field(gt=0, le=5.0)] = 0.8
     ground_inlier_m: Pos = 0.03
     flat_cell_spread_m: Pos = 0.04
     # Ground must lie within this of z = 0 (arena frame, or the CLI cloud convention).

@@ -1,0 +1,187 @@
+"""Obstacle detection against simulated ground truth (seeded), both pipelines side by side.
+
+The full 20-seed campaign is ``tools/detection_campaign.py``; here 5 seeds per cell keep the
+run affordable while every threshold still can fail.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from marted.arena import ArenaMap
+from marted.bench.cases_perception import (
+    THESIS_CRATER,
+    THESIS_DISTANCES_M,
+    THESIS_ROCK_HEIGHTS_M,
+    Scene,
+    detected_tolerance_m,
+    empty_scene,
+    false_obstacles,
+    format_table,
+    in_view,
+    layout_scene,
+    marked,
+    matches,
+    thesis_scene,
+)
+from marted.config import Config
+from marted.messages import Cell
+from marted.perception.detect import detect, detect_sweep
+from marted.perception.grid import arena_grid, mark_detection
+from marted.perception.result import NoGroundError, PerceptionError
+
+SEEDS = 5
+
+
+@pytest.fixture(scope="module")
+def thesis_scenes() -> dict[tuple[str, float, float], list[Scene]]:
+    cases = [("rock", h) for h in THESIS_ROCK_HEIGHTS_M] + [("crater", THESIS_CRATER[1])]
+    return {(kind, size, d): [thesis_scene(kind, size, d, seed) for seed in range(SEEDS)]
+            for kind, size in cases for d in THESIS_DISTANCES_M}
+
+
+def _table(scenes: dict[tuple[str, float, float], list[Scene]], method: str) -> dict[str, dict[float, float]]:
+    table: dict[str, dict[float, float]] = {}
+    for (kind, size, d), trials in scenes.items():
+        label = f"rock {round(size * 1000)} mm" if kind == "rock" else f"crater {round(THESIS_CRATER[0] * 1000)} mm"
+        hits = [matches(detect_sweep(s.sweep, s.config.perception, s.region, method), s.truth[0],
+                        detected_tolerance_m(s.truth[0])) for s in trials]
+        table.setdefault(label, {})[d] = float(np.mean(hits))
+    return table
+
+
+def test_thesis_test_detection_rates(thesis_scenes: dict[tuple[str, float, float], list[Scene]]) -> None:
+    default = _table(thesis_scenes, "default")
+    thesis = _table(thesis_scenes, "thesis")
+    print()
+    print(format_table(f"default pipeline, {SEEDS} terrain seeds per cell, centre on the obstacle", default))
+    print(format_table(f"thesis pipeline, {SEEDS} terrain seeds per cell, centre on the obstacle", thesis))
+    for label, row in default.items():
+        for d, rate in row.items():
+            if label.startswith("crater") and d == 2.5:
+                # From 0.35 m a crater on ground falling away hides entirely behind its rim
+                # (see the campaign notes); about 4 in 5 are seen at 2.5 m.
+                assert rate >= 0.6, (label, d, rate)
+            else:
+                assert rate >= 0.95, (label, d, rate)
+    assert sum(sum(r.values()) for r in default.values()) > sum(sum(r.values()) for r in thesis.values()) + 2
+
+
+def test_no_false_rock_at_crater_rims(thesis_scenes: dict[tuple[str, float, float], list[Scene]]) -> None:
+    for (kind, _, _), trials in thesis_scenes.items():
+        if kind != "crater":
+            continue
+        for s in trials:
+            det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+            t = s.truth[0]
+            rims = [o for o in det.rocks if math.hypot(o.x_m - t.x_m, o.y_m - t.y_m) < t.size_m / 2 + 0.2]
+            assert not rims, rims
+
+
+def test_at_most_one_false_obstacle_in_twenty_empty_sweeps() -> None:
+    false = 0
+    for seed in range(20):
+        s = empty_scene(500 + seed)
+        det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+        false += len(det.obstacles)
+    assert false <= 1
+
+
+def test_random_layouts_mark_every_obstacle_in_view() -> None:
+    rocks = craters = rocks_ok = craters_ok = 0
+    for seed in range(8):
+        s = layout_scene(seed)
+        det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+        grid = mark_detection(arena_grid(ArenaMap.from_config(s.config.arena), 0.05), det)
+        assert false_obstacles(det, s.truth) == 0
+        for t in s.truth:
+            if not in_view(s, t):
+                continue
+            ok = matches(det, t) and marked(grid, t)
+            if t.kind == "rock":
+                rocks += 1
+                rocks_ok += ok
+            else:
+                craters += 1
+                craters_ok += ok
+    print(f"\nlayouts: rocks {rocks_ok}/{rocks}, craters {craters_ok}/{craters} within 3 m, centre within 100 mm")
+    assert rocks >= 10 and rocks_ok == rocks
+    assert craters >= 5 and craters_ok >= 0.8 * craters
+
+
+def test_grid_marks_classes_walls_and_depth() -> None:
+    s = thesis_scene("crater", 0.15, 1.5, 0)
+    det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+    grid = mark_detection(arena_grid(ArenaMap.from_config(s.config.arena), 0.05), det)
+    t = s.truth[0]
+    r, c = grid.cell_of(t.x_m, t.y_m)
+    assert grid.cells[r, c] == Cell.CONCAVE
+    assert grid.depth_m is not None and 0.05 < grid.depth_m[r, c] <= 0.16
+    assert (grid.cells[0, :] == Cell.CONVEX).all() and (grid.cells[:, -1] == Cell.CONVEX).all()
+    assert (grid.cells == Cell.CONCAVE).sum() * 0.05**2 < 0.4  # about the crater, not the arena
+
+
+# --- bad input ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rock_scene() -> Scene:
+    return thesis_scene("rock", 0.115, 1.5, 1)
+
+
+@pytest.mark.parametrize("method", ["default", "thesis"])
+def test_nan_and_inf_points_are_dropped_and_counted(rock_scene: Scene, method: str) -> None:
+    s = rock_scene
+    cloud = s.sweep.cloud()
+    clean = detect(cloud, s.config.perception, s.sweep.sensor_xyz_m(), method, s.region)
+    dirty = cloud.copy()
+    rng = np.random.default_rng(0)
+    idx = rng.choice(cloud.shape[0], 500, replace=False)
+    dirty[idx[:200], 0] = np.nan
+    dirty[idx[200:400], 2] = np.inf
+    dirty[idx[400:], 1] = -np.inf
+    extra = np.concatenate([cloud, dirty[idx]])
+    det = detect(extra, s.config.perception, s.sweep.sensor_xyz_m(), method, s.region)
+    assert det.points_rejected == 500 and det.points_in == cloud.shape[0] + 500
+    assert [(o.kind, round(o.x_m, 6)) for o in det.obstacles] == [(o.kind, round(o.x_m, 6))
+                                                                  for o in clean.obstacles]
+    assert matches(det, s.truth[0])
+
+
+@pytest.mark.parametrize("method", ["default", "thesis"])
+def test_empty_and_groundless_clouds_raise_clear_errors(method: str) -> None:
+    pc = Config().perception
+    sensor = (0.0, 0.0, 0.35)
+    with pytest.raises(NoGroundError, match="the cloud is empty"):
+        detect(np.zeros((0, 3)), pc, sensor, method)
+    with pytest.raises(NoGroundError, match="no finite points"):
+        detect(np.full((50, 3), np.nan), pc, sensor, method)
+    rng = np.random.default_rng(1)
+    # A wall only: a vertical sheet of points 1 m ahead.
+    wall = np.column_stack([np.full(3000, 1.0), rng.uniform(-1, 1, 3000), rng.uniform(0.0, 0.46, 3000)])
+    with pytest.raises(NoGroundError, match="no ground"):
+        detect(wall, pc, sensor, method)
+    # A flat sheet 1.5 m up is no ground either.
+    roof = np.column_stack([rng.uniform(0.5, 3, (3000, 2)), np.full(3000, 1.5)])
+    with pytest.raises(NoGroundError, match="no ground"):
+        detect(roof, pc, sensor, method)
+    with pytest.raises(NoGroundError, match=r"within 4\.0 m"):
+        detect(np.array([[20.0, 0.0, 0.0]]), pc, sensor, method)
+    with pytest.raises(PerceptionError, match="N x 3"):
+        detect(np.zeros((10, 2)), pc, sensor, method)
+
+
+def test_unknown_method_is_an_error() -> None:
+    with pytest.raises(PerceptionError, match="unknown detection method 'magic'"):
+        detect(np.zeros((3, 3)), Config().perception, (0, 0, 0.35), "magic")
+
+
+def test_detection_repeats_exactly(rock_scene: Scene) -> None:
+    s = rock_scene
+    for method in ("default", "thesis"):
+        a = detect_sweep(s.sweep, s.config.perception, s.region, method)
+        b = detect_sweep(s.sweep, s.config.perception, s.region, method)
+        assert a.obstacles == b.obstacles
