@@ -65,6 +65,8 @@ _BIAS_CONFIRM_SAMPLES = 16
 _CENTRIPETAL_WEIGHT = 2.0
 # A floor under the gravity-window variance: accelerometer misalignment that averaging cannot remove.
 _TILT_FLOOR_RAD = 0.01 * _DEG
+# A forward speed beyond this is no rover's (odometry glitch): the sample is used without it.
+_SPEED_LIMIT_M_S = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,6 +90,8 @@ class AhrsParams:
     accel_gate: float = 2.0
     centripetal_speed_m_s: float = 0.4
     drive_accel_corr_s: float = 0.1
+    speed_error_frac: float = 0.05
+    speed_error_m_s: float = 0.02
 
     @classmethod
     def from_config(cls, cfg: AttitudeConfig, data_interval_ms: float, mode: Mode | None = None,
@@ -110,6 +114,8 @@ class AhrsParams:
             accel_gate=cfg.accel_gate,
             drive_accel_corr_s=cfg.drive_accel_corr_s,
             centripetal_speed_m_s=max_speed_m_s,
+            speed_error_frac=cfg.speed_error_frac,
+            speed_error_m_s=cfg.speed_error_m_s,
         )
 
 
@@ -248,8 +254,15 @@ def _rejected(state: AhrsState, reason: str) -> AhrsState:
     )
 
 
-def step(state: AhrsState, sample: ImuSample, dt_s: float, params: AhrsParams) -> AhrsState:
-    """One sample integrated over ``dt_s`` (already clamped); a bad sample leaves the estimate alone."""
+def step(state: AhrsState, sample: ImuSample, dt_s: float, params: AhrsParams,
+         speed_m_s: float | None = None) -> AhrsState:
+    """One sample integrated over ``dt_s`` (already clamped); a bad sample leaves the estimate alone.
+
+    ``speed_m_s`` is the forward speed along body x (wheel odometry, signed), used by fused mode
+    to remove the accelerations of the motion from the gravity reference (thesis mode ignores
+    it). A non-finite or impossible speed is ignored for this sample, with the reason kept; the
+    IMU sample itself is still used.
+    """
     reason = check_sample(sample)
     if not reason and not (params.dt_min_s * 0.999 <= dt_s <= params.dt_max_s * 1.001):
         reason = f"dt {dt_s!r} s is outside [{params.dt_min_s:g}, {params.dt_max_s:g}] s"
@@ -257,21 +270,30 @@ def step(state: AhrsState, sample: ImuSample, dt_s: float, params: AhrsParams) -
         return _rejected(state, reason)
     if params.mode == "thesis":
         return _step_thesis(state, sample, dt_s, params)
-    return _step_fused(state, sample, dt_s, params)
+    speed_reason = ""
+    # One comparison rejects NaN too.
+    if speed_m_s is not None and not -_SPEED_LIMIT_M_S <= speed_m_s <= _SPEED_LIMIT_M_S:
+        speed_reason = (f"speed {speed_m_s!r} m/s is not finite or beyond +-{_SPEED_LIMIT_M_S:g} m/s; "
+                        "sample used without it")
+        speed_m_s = None
+    return _step_fused(state, sample, dt_s, params, speed_m_s, speed_reason)
 
 
-def update(state: AhrsState, sample: ImuSample, params: AhrsParams) -> AhrsState:
+def update(state: AhrsState, sample: ImuSample, params: AhrsParams,
+           speed_m_s: float | None = None) -> AhrsState:
     """The sample's dt from the device timestamps (clamped, with the reason kept), then :func:`step`.
 
     A rejected sample does not move ``last_device_t_ms``: the next good sample then spans the
-    gap, so no interval of motion is dropped.
+    gap, so no interval of motion is dropped. ``speed_m_s``: see :func:`step`.
     """
     reason = check_sample(sample)
     if reason:
         return _rejected(state, reason)
     dt_s, dt_reason = sample_dt(state.last_device_t_ms, sample.device_t_ms, params)
-    new = step(state, sample, dt_s, params)
+    new = step(state, sample, dt_s, params, speed_m_s)
     if dt_reason:
+        if new.reason:
+            dt_reason = f"{dt_reason}; {new.reason}"
         return AhrsState(
             new.r, new.bias_rad_s, new.p_tilt, new.p_tilt_bias, new.p_bias,
             new.p_yaw, new.p_yaw_bias, new.p_bias_z, new.last_device_t_ms,
@@ -304,7 +326,8 @@ def _step_thesis(state: AhrsState, sample: ImuSample, dt_s: float, params: AhrsP
     )
 
 
-def _step_fused(state: AhrsState, sample: ImuSample, dt_s: float, p: AhrsParams) -> AhrsState:
+def _step_fused(state: AhrsState, sample: ImuSample, dt_s: float, p: AhrsParams,
+                speed_m_s: float | None, speed_reason: str) -> AhrsState:
     bx, by, bz = state.bias_rad_s
     gx, gy, gz = sample.gyro_dps
     wx, wy, wz = gx * _DEG - bx, gy * _DEG - by, gz * _DEG - bz
@@ -330,7 +353,23 @@ def _step_fused(state: AhrsState, sample: ImuSample, dt_s: float, p: AhrsParams)
 
     # The gravity innovation: the small body-frame rotation that turns the predicted gravity
     # direction R^T (0, 0, -1) onto the measured one.
-    ax, ay, az = sample.accel_g
+    raw_x, raw_y, raw_z = ax, ay, az = sample.accel_g
+    if speed_m_s is not None:
+        # The motion's own acceleration, removed before the tilt correction (what ArduPilot does
+        # with airspeed). The 1044 reads R^T (g_vec - a) / g0, i.e. gravity minus a_body / g0,
+        # so the gravity direction is the reading PLUS a_body / g0. The wheels carry the body
+        # along its x axis: v_body = (v, 0, 0), and in the rotating body frame
+        # a_body = dv/dt + omega x v_body = (dv/dt, v w_z, -v w_y). A left turn (w_z > 0)
+        # accelerates toward +y (left) and reads -v w_z / g0 on y, which alone looks like a
+        # positive roll (g_body y = -cos p sin r): adding v w_z / g0 cancels it. The -v w_y
+        # term (riding over a crest or into a dip) moves the specific-force norm off 1 g and,
+        # on a slope, the gravity direction too. dv/dt is left to the acceleration gate:
+        # differenced odometry (held 20-50 ms updates, a few % of slip noise each) is noisier
+        # and later than the gate is good, and speed-ups and brakes are short (tried on the
+        # campaign drives: a 0.1 s derivative filter raised seed 7's worst pitch error from
+        # 0.09 to 0.31 deg).
+        ay = ay + speed_m_s * wz / G0_M_S2
+        az = az - speed_m_s * wy / G0_M_S2
     n2 = ax * ax + ay * ay + az * az
     lo, hi = _ACCEL_NORM_BAND_G
     in_band = lo * lo < n2 < hi * hi
@@ -347,7 +386,7 @@ def _step_fused(state: AhrsState, sample: ImuSample, dt_s: float, p: AhrsParams)
     # consistent with the predicted gravity (the slow tail of a deceleration passes the first
     # two tests), for a while.
     mx, my, mz = state.accel_mean_g
-    dx, dy, dz = ax - mx, ay - my, az - mz
+    dx, dy, dz = raw_x - mx, raw_y - my, raw_z - mz
     alpha = dt_s / _STILL_MEAN_TAU_S
     alpha = 1.0 if alpha > 1.0 else alpha
     accel_mean: Vec3 = (mx + alpha * dx, my + alpha * dy, mz + alpha * dz)
@@ -416,10 +455,15 @@ def _step_fused(state: AhrsState, sample: ImuSample, dt_s: float, p: AhrsParams)
             d = _NORM_TO_HORIZONTAL * (n - 1.0)
             s_a = s_a + d * d
             # A turn at body rate w_z carries up to v_max * w_z of centripetal acceleration along
-            # body y (the IMU cannot see v; the rover's top speed bounds it). It lasts the whole
-            # arc, so it weighs like drive_accel_corr_s of correlated error, and it only tilts
-            # the reading about body x: roll loses weight in turns, pitch keeps it.
-            c = p.centripetal_speed_m_s * wz / G0_M_S2
+            # body y (without a speed input the IMU cannot see v; the rover's top speed bounds
+            # it). It lasts the whole arc, so it weighs like drive_accel_corr_s of correlated
+            # error, and it only tilts the reading about body x: roll loses weight in turns,
+            # pitch keeps it. With the speed removed only the speed's own error is left.
+            if speed_m_s is None:
+                c = p.centripetal_speed_m_s * wz / G0_M_S2
+            else:
+                v_err = p.speed_error_frac * abs(speed_m_s) + p.speed_error_m_s
+                c = v_err * wz / G0_M_S2
             s_x = s_a + c * c * (corr if corr > 1.0 else 1.0) * _CENTRIPETAL_WEIGHT
         k_x, k_angle, k_bias = p11 / s_x, p11 / s_a, p12 / s_a
         k_bias_x = p12 / s_x
@@ -438,7 +482,7 @@ def _step_fused(state: AhrsState, sample: ImuSample, dt_s: float, p: AhrsParams)
     return AhrsState(
         r, (bx, by, bz), p11, p12, p22, y11, y12, y22, sample.device_t_ms,
         accel_mean, still_s, (gx * _DEG - bx, gy * _DEG - by, gz * _DEG - bz), (ox, oy, oz), pending,
-        state.samples + 1, state.rejected, state.clamped, "",
+        state.samples + 1, state.rejected, state.clamped, speed_reason,
     )
 
 

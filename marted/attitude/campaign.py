@@ -10,6 +10,9 @@ AHRS starts from that calibration and runs every sample; every ``gimbal_period_m
 commands the servos from the AHRS output. Errors are taken at every sample after the window:
 roll/pitch against the truth, and the scan-plane tilt from the true attitude and the servos'
 actual angles at that instant.
+
+With ``with_speed`` the AHRS also gets the forward speed the daemon takes from wheel odometry
+(:func:`odometry_speed`): updated every 50 ms, held in between, over-reading by the skid slip.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from marted.messages import FloatArray, ImuSample
 class DriveResult:
     seed: int
     mode: str
+    with_speed: bool
     t_s: FloatArray  # times scored (after the zeroing window)
     roll_err_rad: FloatArray
     pitch_err_rad: FloatArray
@@ -82,9 +86,28 @@ def simulate_samples(profile: DriveProfile, config: Config, seed: int) -> list[I
     return out
 
 
+def odometry_speed(profile: DriveProfile, rng: np.random.Generator, period_s: float = 0.05,
+                   slip_max: float = 0.05) -> FloatArray:
+    """The forward speed wheel odometry reports at each sample time.
+
+    A new reading every ``period_s``: the true speed at that instant times ``1 + slip``, slip
+    drawn afresh from U(0, slip_max) for each reading (skid steering over-reads the speed),
+    held until the next one.
+    """
+    if not (period_s > 0.0 and 0.0 <= slip_max < 1.0):
+        raise ValueError(f"need period_s > 0 and 0 <= slip_max < 1 (got {period_s}, {slip_max})")
+    t = profile.t_s
+    n_updates = math.floor(float(t[-1]) / period_s) + 1
+    t_update = np.arange(n_updates) * period_s
+    reading = np.interp(t_update, t, profile.speed_m_s) * (1.0 + rng.uniform(0.0, slip_max, n_updates))
+    k = np.minimum((t / period_s + 1e-9).astype(np.int64), n_updates - 1)
+    out: FloatArray = reading[k]
+    return out
+
+
 def run_drive(seed: int, config: Config, mode: ahrs.Mode = "fused", duration_s: float = 600.0,
               with_sass: bool = True, profile: DriveProfile | None = None,
-              samples: list[ImuSample] | None = None) -> DriveResult:
+              samples: list[ImuSample] | None = None, with_speed: bool = False) -> DriveResult:
     still_start_s = config.attitude.zeroing_window_s + config.sim.imu.zero_duration_ms / 1000.0
     if profile is None:
         profile = generate(seed, duration_s, config.imu.data_interval_ms / 1000.0, still_start_s)
@@ -100,6 +123,9 @@ def run_drive(seed: int, config: Config, mode: ahrs.Mode = "fused", duration_s: 
                                          config.rover.max_speed_m_s)
     state = ahrs.initial_state(params, cal.gravity_g, cal.gyro_bias_dps, cal.samples, cal.window_s,
                                yaw_rad=float(profile.yaw_rad[k_end - 1]), device_t_ms=cal.last_device_t_ms)
+    speed: list[float | None] = [None] * t.shape[0]
+    if with_speed:
+        speed = odometry_speed(profile, np.random.default_rng(seed + 104729)).tolist()
     n = t.shape[0] - k_end
     est = np.empty((n, 3))
     sigma = np.empty(n)
@@ -114,7 +140,7 @@ def run_drive(seed: int, config: Config, mode: ahrs.Mode = "fused", duration_s: 
 
         servos = GimbalServos(config.gimbal, float(t[k_end]))
     for i, k in enumerate(range(k_end, t.shape[0])):
-        state = ahrs.update(state, samples[k], params)
+        state = ahrs.update(state, samples[k], params, speed[k])
         roll, pitch, yaw = state.roll_pitch_yaw_rad
         est[i] = roll, pitch, yaw
         sigma[i] = state.tilt_sigma_rad
@@ -128,7 +154,7 @@ def run_drive(seed: int, config: Config, mode: ahrs.Mode = "fused", duration_s: 
             scan[i] = sass.residual_tilt(float(profile.roll_rad[k]), float(profile.pitch_rad[k]), gr, gp,
                                          limiter.roll_off_rad, limiter.pitch_off_rad)
     return DriveResult(
-        seed=seed, mode=mode, t_s=t[k_end:],
+        seed=seed, mode=mode, with_speed=with_speed, t_s=t[k_end:],
         roll_err_rad=_wrap(est[:, 0] - profile.roll_rad[k_end:]),
         pitch_err_rad=_wrap(est[:, 1] - profile.pitch_rad[k_end:]),
         yaw_err_rad=_wrap(est[:, 2] - profile.yaw_rad[k_end:]),

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from marted.bench import BenchCase
 
 
-def _ahrs_setup(mode: str) -> Callable[[], Callable[[], object]]:
+def _ahrs_setup(mode: str, with_speed: bool = False) -> Callable[[], Callable[[], object]]:
     def setup() -> Callable[[], object]:
         from marted.attitude import ahrs, campaign, drive_profile
         from marted.config import Config
@@ -21,6 +21,12 @@ def _ahrs_setup(mode: str) -> Callable[[], Callable[[], object]]:
         config = Config()
         profile = drive_profile.generate(3, 120.0, config.imu.data_interval_ms / 1000.0, 5.0)
         samples = campaign.simulate_samples(profile, config, 11)[320:]
+        # Wheel-odometry speed as the daemon passes it (50 ms updates held, slip), or none.
+        speeds: list[float | None] = [None] * len(samples)
+        if with_speed:
+            import numpy as np
+
+            speeds = campaign.odometry_speed(profile, np.random.default_rng(12)).tolist()[320:]
         params = ahrs.AhrsParams.from_config(config.attitude, config.imu.data_interval_ms,
                                              "thesis" if mode == "thesis" else "fused")
         start = ahrs.initial_state(params, samples[0].accel_g, (0.0, 0.0, 0.0), 188, 3.0,
@@ -33,7 +39,7 @@ def _ahrs_setup(mode: str) -> Callable[[], Callable[[], object]]:
             k = next(feed)
             if k == 0:
                 state = start  # the recording wrapped: start over instead of timing a clamped dt
-            state = ahrs.update(state, samples[k], params)
+            state = ahrs.update(state, samples[k], params, speeds[k])
             return state
 
         return one
@@ -61,6 +67,8 @@ def _sass_setup() -> Callable[[], object]:
 CASES: list[BenchCase] = [
     BenchCase("attitude.ahrs_step_fused", "us", _ahrs_setup("fused"), repeats=3000, goal=20.0,
               note="fused AHRS update of one 1044 sample (dt, Rodrigues, stillness, gravity gate, covariance)"),
+    BenchCase("attitude.ahrs_step_fused_speed", "us", _ahrs_setup("fused", with_speed=True), repeats=3000,
+              goal=20.0, note="fused AHRS update with the odometry forward speed (centripetal removal)"),
     BenchCase("attitude.ahrs_step_thesis", "us", _ahrs_setup("thesis"), repeats=3000, goal=20.0,
               note="thesis AHRS update of one sample (eqs. 20-22, re-orthonormalisation)"),
     BenchCase("attitude.sass_update", "us", _sass_setup, repeats=3000, goal=20.0,

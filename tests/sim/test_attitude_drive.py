@@ -1,11 +1,15 @@
 """Attitude on the simulator: the 600 s drive campaign (3 seeds here, 20 in tools/), zero-gyro.
 
+Each seed's drive runs twice on the same IMU samples: the IMU alone, and with the forward speed
+of wheel odometry as AHRS input (50 ms updates held, slip U(0, 0.05)), as the daemon runs it.
+
 The full 20-seed campaign: ``python tools/attitude_campaign.py`` (figures in its output).
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import math
 from pathlib import Path
@@ -14,12 +18,12 @@ import numpy as np
 import pytest
 
 from marted import cli, hal
-from marted.attitude import campaign
+from marted.attitude import campaign, drive_profile
 from marted.attitude.zeroing import RoverMoving, zero_gyro
 from marted.clock import LoopClock, run
 from marted.commands.zero_gyro import zero_and_save
 from marted.config import Config
-from marted.messages import DriveCommand
+from marted.messages import DriveCommand, ImuSample
 from marted.sim.rig import SimRig
 from marted.sim.world import World
 
@@ -27,9 +31,20 @@ DEG = math.pi / 180.0
 START = {"x_m": 0.8, "y_m": 1.89, "yaw_deg": 0.0}
 
 
+@functools.cache
+def _drive(seed: int) -> tuple[drive_profile.DriveProfile, list[ImuSample]]:
+    config = Config()
+    still_start_s = config.attitude.zeroing_window_s + config.sim.imu.zero_duration_ms / 1000.0
+    profile = drive_profile.generate(seed, 600.0, config.imu.data_interval_ms / 1000.0, still_start_s)
+    return profile, campaign.simulate_samples(profile, config, seed + 7919)
+
+
+@pytest.mark.parametrize("with_speed", [False, True], ids=["imu_only", "with_speed"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_fused_600s_drive_roll_pitch_and_scan_plane(seed: int) -> None:
-    result = campaign.run_drive(seed, Config(), "fused", 600.0, with_sass=True)
+def test_fused_600s_drive_roll_pitch_and_scan_plane(seed: int, with_speed: bool) -> None:
+    profile, samples = _drive(seed)
+    result = campaign.run_drive(seed, Config(), "fused", 600.0, with_sass=True, profile=profile, samples=samples,
+                                with_speed=with_speed)
     s = result.summary()
     assert result.t_s[-1] - result.t_s[0] > 590.0 and result.moving_fraction > 0.8
     assert s["roll_rms_deg"] <= 0.1 and s["pitch_rms_deg"] <= 0.1, s
@@ -37,6 +52,9 @@ def test_fused_600s_drive_roll_pitch_and_scan_plane(seed: int) -> None:
     assert s["scan_tilt_p99_deg"] <= 0.5, s
     # The thesis requirement (1.07 deg) holds at every instant but bump transients.
     assert np.mean(result.scan_tilt_rad > 1.07 * DEG) < 0.002
+    if with_speed:
+        # Removing the centripetal acceleration lifts the IMU-only roll floor of long arcs.
+        assert s["roll_rms_deg"] <= 0.03 and s["roll_max_deg"] <= 0.15, s
 
 
 def test_thesis_mode_fails_the_same_drive() -> None:
