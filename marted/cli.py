@@ -17,7 +17,18 @@ from marted import __version__
 
 # One line per subcommand module, in the order ``--help`` lists them.
 COMMANDS: tuple[str, ...] = (
+    "marted.commands.sim",
+    "marted.commands.run",
     "marted.commands.world",
+    "marted.commands.localize",
+    "marted.commands.lidar_emulator",
+    "marted.commands.can_emulator",
+    "marted.commands.detect",
+    "marted.commands.plan",
+    "marted.commands.zero_gyro",
+    "marted.commands.attitude",
+    "marted.commands.operator",
+    "marted.commands.plot",
     "marted.commands.bench",
 )
 

@@ -163,9 +163,14 @@ async def sleep_until(clock: Clock, deadline_s: float) -> None:
     await asyncio.sleep(max(0.0, delay_s))
 
 
-def run(coro, *, virtual: bool, start_s: float = 0.0):  # type: ignore[no-untyped-def]
-    """Run ``coro`` to completion on a virtual-time or a real-time loop."""
-    loop: asyncio.AbstractEventLoop = VirtualTimeLoop(start_s) if virtual else asyncio.new_event_loop()
+def run(coro, *, virtual: bool, start_s: float = 0.0, real_io_grace_s: float = 0.0):  # type: ignore[no-untyped-def]
+    """Run ``coro`` to completion on a virtual-time or a real-time loop.
+
+    ``real_io_grace_s``: before each virtual jump, how long to wait for real I/O from peers in
+    other threads (driver reader threads); 0 when everything lives on the loop.
+    """
+    loop: asyncio.AbstractEventLoop = (VirtualTimeLoop(start_s, real_io_grace_s) if virtual
+                                       else asyncio.new_event_loop())
     try:
         return loop.run_until_complete(coro)
     finally:

@@ -220,14 +220,25 @@ class AttitudeConfig(Section):
     drive_accel_sigma_g: Pos = 0.001
     drive_accel_corr_s: Pos = 0.1  # how long driving accelerations last (their correlation time)
     accel_gate: Annotated[float, Field(ge=1.0, le=10.0)] = 2.0
+    # Forward-speed input (wheel odometry): its error, relative (skid slip) plus absolute (the
+    # lag of a held 20-50 ms update), weighs the centripetal residual left after removing v * w_z.
+    speed_error_frac: Annotated[float, Field(ge=0.0, le=1.0)] = 0.05
+    speed_error_m_s: NonNeg = 0.02
 
 
 class SassConfig(Section):
     roll_offset_deg: float = 0.0
     pitch_offset_deg: float = 0.0
+    # 3D sweeps. "ground_range": scan lines evenly spaced on flat ground from sweep_near_m to
+    # sweep_far_m (even angle steps leave 12 cm between lines at 2.5 m, enough to miss a
+    # crater's visible inside). "angle": evenly in angle over the two pitch limits (degrees
+    # above the horizon, so -25 looks down).
+    sweep_spacing: Literal["ground_range", "angle"] = "ground_range"
+    sweep_near_m: Pos = 0.45
+    sweep_far_m: Pos = 4.0
     sweep_min_pitch_deg: float = -25.0
     sweep_max_pitch_deg: float = 5.0
-    sweep_scans: Annotated[int, Field(ge=2, le=1000)] = 90
+    sweep_scans: Annotated[int, Field(ge=2, le=1000)] = 100
     # Servo targets lead the attitude by this much (half the update period plus servo lag).
     lead_ms: Annotated[float, Field(ge=0, le=500)] = 50.0
 
@@ -320,10 +331,13 @@ class PlanningConfig(Section):
     tier2_margin_scale: Frac = 0.5
     # Tier 3 crosses concave cells shallower than rover.wheel_clearance_m at this cost per metre.
     tier3_concave_cost: Annotated[float, Field(ge=1)] = 5.0
+    # Crater depths are lower bounds (the floor is rarely in view): tier 3 crosses a concave
+    # cell only when depth x this factor is below rover.wheel_clearance_m.
+    tier3_depth_safety_factor: Annotated[float, Field(ge=1)] = 2.0
     # Unknown cells: "traversable" at unknown_cost_factor per metre (the arena is mostly free and
     # every sweep replans), or "blocked" (treated as convex obstacles and inflated).
     unknown_policy: Literal["traversable", "blocked"] = "traversable"
-    unknown_cost_factor: Annotated[float, Field(ge=1)] = 1.5
+    unknown_cost_factor: Annotated[float, Field(ge=1)] = 3.0
     # Cells outside the grid are walls (the grid covers the arena interior).
     border_blocked: bool = True
     # Where the rover cannot turn in place (outside the Turn Grid) at the start, or must arrive
@@ -335,7 +349,7 @@ class MissionConfig(Section):
     duration_s: Pos = 600.0
     dig_dwell_s: Pos = 30.0
     dump_dwell_s: Pos = 15.0
-    return_reserve_s: NonNeg = 60.0
+    return_reserve_s: NonNeg = 15.0
     recalibrate_tilt_sigma_deg: Pos = 0.5
 
 

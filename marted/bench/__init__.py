@@ -19,7 +19,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 CASE_MODULES: tuple[str, ...] = (
+    "marted.bench.cases_hokuyo",
+    "marted.bench.cases_can",
     "marted.bench.cases_sim",
+    "marted.bench.cases_sim_rover",
+    "marted.bench.cases_localization",
+    "marted.bench.cases_perception",
+    "marted.bench.cases_planning",
+    "marted.bench.cases_attitude",
+    "marted.bench.cases_recording",
 )
 
 

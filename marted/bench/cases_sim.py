@@ -36,7 +36,7 @@ def _sweep_setup() -> Callable[[], object]:
     world = World.generate(config, 7)
     s = config.sass
     # Positive gimbal pitch tilts the beam down: sweep from 5 deg up to 25 deg down.
-    pitches = list(-np.radians(np.linspace(s.sweep_max_pitch_deg, s.sweep_min_pitch_deg, s.sweep_scans)))
+    pitches = list(-np.radians(np.linspace(s.sweep_max_pitch_deg, s.sweep_min_pitch_deg, 90)))
     rng = np.random.default_rng(0)
     simulate_sweep(world, 1.0, 1.9, 0.2, pitches[:2], rng, config)  # JIT warm-up
     return lambda: simulate_sweep(world, 1.0, 1.9, 0.2, pitches, rng, config)

@@ -89,8 +89,13 @@ def initial_state(fix: Fix, t_s: float, cfg: LocalizationConfig, lidar_forward_m
     return TrackState(t_s, mean, P)
 
 
-def predict(state: TrackState, ds_m: float, dyaw_rad: float, t_s: float, cfg: LocalizationConfig) -> TrackState:
-    """Dead reckoning over a wheel-travel step ``ds_m`` with wheel turn ``dyaw_rad`` ending at ``t_s``."""
+def predict(state: TrackState, ds_m: float, dyaw_rad: float, t_s: float, cfg: LocalizationConfig,
+            yaw_sigma_frac: float | None = None) -> TrackState:
+    """Dead reckoning over a wheel-travel step ``ds_m`` with turn ``dyaw_rad`` ending at ``t_s``.
+
+    The turn comes from the wheels (``yaw_sigma_frac`` None: ``cfg.wheel_yaw_sigma_frac``) or
+    from the AHRS yaw increment, which a skid-steer rover measures far better than its wheels.
+    """
     dt_s = min(max(t_s - state.t_s, 0.0), _DT_MAX_S)
     x, y, yaw, b = state.mean
     mid = yaw + 0.5 * dyaw_rad  # midpoint heading of the arc
@@ -103,7 +108,8 @@ def predict(state: TrackState, ds_m: float, dyaw_rad: float, t_s: float, cfg: Lo
     # random walks over the distance (variance proportional to |ds|).
     var_along = cfg.odometry_sigma_m_sqrt_m**2 * abs(ds_m)
     var_lat = cfg.lateral_sigma_m_sqrt_m**2 * abs(ds_m)
-    var_turn = (cfg.wheel_yaw_sigma_frac * dyaw_rad) ** 2
+    frac = cfg.wheel_yaw_sigma_frac if yaw_sigma_frac is None else yaw_sigma_frac
+    var_turn = (frac * dyaw_rad) ** 2
     G = np.array([[c, -s, -0.5 * ds_m * s], [s, c, 0.5 * ds_m * c], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
     Q = G @ np.diag([var_along, var_lat, var_turn]) @ G.T
     Q[3, 3] += math.radians(cfg.ahrs_offset_walk_deg_sqrt_s) ** 2 * dt_s
@@ -183,13 +189,20 @@ class PoseTracker:
         yaw = self._ahrs_yaw_rad if ahrs_yaw_rad is None else ahrs_yaw_rad
         self.state = initial_state(fix, t_s, self.cfg, self.lidar_forward_m, yaw)
 
-    def on_odometry(self, odom: WheelOdometry) -> bool:
-        """Predict with the wheel travel since the previous sample; False when the sample is unusable."""
+    def on_odometry(self, odom: WheelOdometry, ahrs_yaw_rad: float | None = None) -> bool:
+        """Predict with the wheel travel since the previous sample; False when the sample is unusable.
+
+        With ``ahrs_yaw_rad`` (the AHRS heading at the same time) the turn is the AHRS yaw
+        increment instead of the wheels' (skid steer slips most when it turns).
+        """
         values = (odom.t_s, odom.left_m, odom.right_m)
         if not all(math.isfinite(v) for v in values):
             self.ignored_inputs += 1
             return False
+        if ahrs_yaw_rad is not None and not math.isfinite(ahrs_yaw_rad):
+            ahrs_yaw_rad = None
         prev, self._odom = self._odom, odom
+        prev_yaw, self._ahrs_yaw_rad = self._ahrs_yaw_rad, ahrs_yaw_rad
         if prev is None or self.state is None:
             return True
         if odom.t_s < prev.t_s:
@@ -203,7 +216,11 @@ class PoseTracker:
         if abs(dl) > limit_m or abs(dr) > limit_m:
             self.ignored_inputs += 1
             return False
-        self.state = predict(self.state, 0.5 * (dl + dr), (dr - dl) / self.track_m, odom.t_s, self.cfg)
+        if ahrs_yaw_rad is not None and prev_yaw is not None:
+            dyaw, frac = wrap_rad(ahrs_yaw_rad - prev_yaw), self.cfg.gyro_yaw_sigma_frac
+        else:
+            dyaw, frac = (dr - dl) / self.track_m, None
+        self.state = predict(self.state, 0.5 * (dl + dr), dyaw, odom.t_s, self.cfg, frac)
         return True
 
     def on_attitude(self, attitude: Attitude) -> bool:

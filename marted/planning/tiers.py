@@ -68,7 +68,11 @@ def tier_masks(grid: OccupancyGrid, tier: int, rover: RoverConfig,
     shallow = np.zeros(cells.shape, dtype=np.bool_)
     if tier == 3 and grid.depth_m is not None:
         with np.errstate(invalid="ignore"):
-            shallow = concave & np.isfinite(grid.depth_m) & (grid.depth_m < rover.wheel_clearance_m)
+            # A crater's depth in the grid is the deepest point the LIDAR saw: from a 0.35 m
+            # sensor that is a lower bound, so tier 3 crosses only where the depth times a
+            # safety factor is still shallower than the wheel clearance.
+            depth = grid.depth_m * planning.tier3_depth_safety_factor
+            shallow = concave & np.isfinite(depth) & (depth < rover.wheel_clearance_m)
     obstacle = convex | (concave & ~shallow)
     if planning.unknown_policy == "blocked":
         obstacle = obstacle | unknown

@@ -10,6 +10,7 @@ The output depends only on its inputs, so the same world gives the same bytes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -43,6 +44,18 @@ def _hillshade(z: FloatArray, px_m: float, azimuth_deg: float = 315.0, altitude_
     return np.asarray(np.clip(shade / math.sin(alt), 0.0, 1.5), dtype=np.float64)
 
 
+def pixel_mapping(world: World, px_per_m: float = 100.0) -> Callable[[float, float], tuple[float, float]]:
+    """Arena metres -> pixel coordinates of the image :func:`render_world` draws (for overlays)."""
+    a = world.arena
+    x0, y0 = -_MARGIN_M, -_MARGIN_M
+    h_px = round((a.width_m + 2 * _MARGIN_M) * px_per_m)
+
+    def to_px(x_m: float, y_m: float) -> tuple[float, float]:
+        return (x_m - x0) * px_per_m, _HEADER_PX + h_px - (y_m - y0) * px_per_m
+
+    return to_px
+
+
 def render_world(world: World, px_per_m: float = 100.0, points_m: FloatArray | None = None,
                  sensor_xy_m: tuple[float, float] | None = None) -> Image.Image:
     """The world seen from above, arena x to the right and y up."""
@@ -50,9 +63,7 @@ def render_world(world: World, px_per_m: float = 100.0, points_m: FloatArray | N
     x0, y0 = -_MARGIN_M, -_MARGIN_M
     w_px = round((a.length_m + 2 * _MARGIN_M) * px_per_m)
     h_px = round((a.width_m + 2 * _MARGIN_M) * px_per_m)
-
-    def to_px(x_m: float, y_m: float) -> tuple[float, float]:
-        return (x_m - x0) * px_per_m, _HEADER_PX + h_px - (y_m - y0) * px_per_m
+    to_px = pixel_mapping(world, px_per_m)
 
     xs = x0 + (np.arange(w_px) + 0.5) / px_per_m
     ys = y0 + (h_px - np.arange(h_px) - 0.5) / px_per_m

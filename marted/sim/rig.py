@@ -74,9 +74,13 @@ def start_pose(config: Config, rng: np.random.Generator) -> tuple[float, float, 
     c, s = abs(math.cos(yaw_rad)), abs(math.sin(yaw_rad))
     hx = c * rover.length_m / 2.0 + s * rover.width_m / 2.0
     hy = s * rover.length_m / 2.0 + c * rover.width_m / 2.0
+    # A drawn position leaves room to turn in place (the mission's first move): the judges
+    # place the rover anywhere in the zone, but a rover that cannot turn there has to be
+    # placed again, so the simulator does not generate such starts.
+    turn_r = 0.5 * math.hypot(rover.length_m, rover.width_m)
     problems = []
     if st.x_m is None:
-        lo, hi = hx + st.margin_m, arena.start_zone_end_m - hx - st.margin_m
+        lo, hi = turn_r + st.margin_m, arena.start_zone_end_m - turn_r - st.margin_m
         if hi < lo:
             problems.append(f"sim.start: the rover ({hx * 2:.2f} m long at this heading) does not fit the "
                             f"starting zone with margin_m {st.margin_m}")
@@ -87,7 +91,7 @@ def start_pose(config: Config, rng: np.random.Generator) -> tuple[float, float, 
             problems.append(f"sim.start.x_m: the footprint must lie inside the arena ({hx:.3f} to "
                             f"{arena.length_m - hx:.3f} m at this heading, got {x_m})")
     if st.y_m is None:
-        lo, hi = hy + st.margin_m, arena.width_m - hy - st.margin_m
+        lo, hi = turn_r + st.margin_m, arena.width_m - turn_r - st.margin_m
         y_m = lo + uy * max(0.0, hi - lo)
     else:
         y_m = st.y_m

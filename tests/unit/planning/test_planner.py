@@ -238,9 +238,9 @@ def test_unknown_cells_policy():
     start = Waypoint(1.0, 1.9, 0.0)
     crossing = Planner(ROVER, PLANNING).plan(grid, start, (6.0, 1.9))
     assert crossing.ok and crossing.turns == 0
-    # Four unknown cells cost 1.5 each instead of 1.
+    # Four unknown cells cost unknown_cost_factor each instead of 1.
     free = Planner(ROVER, PLANNING).plan(open_grid(), start, (6.0, 1.9))
-    assert crossing.cost == pytest.approx(free.cost + 4 * 0.05 * 0.5)
+    assert crossing.cost == pytest.approx(free.cost + 4 * 0.05 * (PLANNING.unknown_cost_factor - 1.0))
     blocked = Planner(ROVER, PLANNING.model_copy(update={"unknown_policy": "blocked"})).plan(
         grid, start, (6.0, 1.9))
     assert not blocked.ok and "goal enclosed" in blocked.reason

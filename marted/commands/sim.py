@@ -1,0 +1,86 @@
+"""``marted sim``: full simulated missions (the main job), one or a seeded campaign."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from marted.commands import add_config_argument, config_from_args
+
+NAME = "sim"
+HELP = "run full RMC missions on the simulator in virtual time (the daemon's own code)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_argument(parser)
+    parser.add_argument("--seed", type=int, default=None, help="world and noise seed (default: the config's sim.seed)")
+    parser.add_argument("--runs", type=int, default=1, metavar="K", help="run K missions with seeds seed..seed+K-1")
+    parser.add_argument("--out", default="run/sim", metavar="DIR", help="where summary.json and map.png go")
+    parser.add_argument("--realtime", action="store_true", help="run on the wall clock instead of virtual time")
+    parser.add_argument("--through-emulators", action="store_true",
+                        help="real drivers against the SCIP 2.0 emulator and the CAN controller node")
+    parser.add_argument("--duration-s", type=float, default=None, help="mission length (default: mission.duration_s)")
+    parser.add_argument("--quiet", action="store_true", help="only the summary (no state lines)")
+
+
+def _progress(done: int, total: int, ok: int, width: int = 30) -> str:
+    filled = int(width * done / max(1, total))
+    return f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total}  success {ok}/{done}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from marted import clock, logsetup
+    from marted.simrun import run_mission, write_outputs
+
+    base = config_from_args(args)
+    logsetup.configure("warning" if args.quiet or args.runs > 1 else base.logging.level, base.logging.format)
+    seed0 = base.sim.seed if args.seed is None else args.seed
+    out = Path(args.out)
+    summaries = []
+    for k in range(args.runs):
+        seed = seed0 + k
+        updates: dict[str, dict[str, object]] = {"sim": {"seed": seed}}
+        if args.duration_s is not None:
+            updates["mission"] = {"duration_s": args.duration_s}
+        config = base.with_updates(**updates)
+        # The CAN driver's reader thread needs a moment of real time to hand frames over.
+        grace_s = 0.002 if args.through_emulators else 0.0
+        outcome = clock.run(run_mission(config, through_emulators=args.through_emulators),
+                            virtual=not args.realtime, real_io_grace_s=grace_s)
+        run_dir = out if args.runs == 1 else out / f"seed{seed:04d}"
+        write_outputs(outcome, run_dir)
+        summaries.append(outcome.summary)
+        if args.runs > 1:
+            ok = sum(1 for s in summaries if s["success"])
+            print(_progress(k + 1, args.runs, ok), end="", file=sys.stderr, flush=True)
+    if args.runs > 1:
+        print(file=sys.stderr)
+        campaign = _campaign(summaries)
+        (out / "campaign.json").write_text(json.dumps(campaign, indent=2) + "\n", encoding="utf-8")
+        print(json.dumps(campaign))
+        return 0 if campaign["failures"] == 0 else 1
+    s = summaries[0]
+    print(json.dumps({k: v for k, v in s.items() if k not in ("collision_events",)}))
+    return 0 if s["success"] else 1
+
+
+def _campaign(summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(summaries)
+    cycles = sorted(int(s["cycles"]) for s in summaries)
+    failures = [s["seed"] for s in summaries if not s["success"]]
+    return {
+        "runs": n,
+        "success_rate": round((n - len(failures)) / max(1, n), 4),
+        "failures": len(failures),
+        "failed_seeds": failures,
+        "collisions": sum(int(s["collisions"]) for s in summaries),
+        "cycles_min": cycles[0] if cycles else 0,
+        "cycles_median": cycles[n // 2] if cycles else 0,
+        "cycles_max": cycles[-1] if cycles else 0,
+        "cycles_histogram": {str(c): cycles.count(c) for c in sorted(set(cycles))},
+        "max_localization_error_m": max(float(s["max_localization_error_m"]) for s in summaries),
+        "wall_s_total": round(sum(float(s["wall_s"]) for s in summaries), 1),
+    }

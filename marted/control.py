@@ -1,0 +1,102 @@
+"""Waypoint following for a skid-steer rover: turn in place, then drive straight legs (pure).
+
+The planner's paths are zero-point turns and straight lines (thesis 5.2), so the follower has
+two modes. ``turn``: spin in place toward the next leg's heading until within a tolerance.
+``drive``: follow the straight leg with a speed profile that can still stop at the waypoint
+(v = sqrt(2 a s)) and a steering term on heading error and cross-track error, so odometry
+drift is corrected toward the planned line rather than accumulated.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+
+def wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True, slots=True)
+class FollowParams:
+    max_speed_m_s: float
+    max_accel_m_s2: float
+    max_turn_rate_rad_s: float
+    track_m: float
+    heading_tolerance_rad: float = math.radians(1.5)
+    arrive_tolerance_m: float = 0.03
+    k_heading: float = 2.5  # 1/s: heading error -> turn rate while driving
+    k_cross: float = 3.0  # 1/(m s): cross-track error -> turn rate while driving
+    k_turn: float = 3.0  # 1/s: heading error -> turn rate while turning in place
+    min_turn_rate_rad_s: float = math.radians(4.0)
+    min_speed_m_s: float = 0.03
+
+
+@dataclass(frozen=True, slots=True)
+class FollowCommand:
+    left_m_s: float
+    right_m_s: float
+    mode: Literal["turn", "drive", "arrived"]
+    heading_error_rad: float
+    cross_track_m: float
+    remaining_m: float
+
+
+def _wheels(v_m_s: float, omega_rad_s: float, track_m: float) -> tuple[float, float]:
+    half = 0.5 * track_m * omega_rad_s
+    return v_m_s - half, v_m_s + half
+
+
+def follow_step(
+    x_m: float, y_m: float, yaw_rad: float,
+    start_xy: tuple[float, float], goal_xy: tuple[float, float],
+    p: FollowParams, turning: bool,
+    final_yaw_rad: float | None = None,
+) -> FollowCommand:
+    """One control step toward ``goal_xy`` along the leg from ``start_xy``.
+
+    ``turning`` is the caller's mode memory: True until the heading is within tolerance at the
+    start of a leg (hysteresis: a leg is not re-entered into turn mode for small errors).
+    With ``final_yaw_rad``, a leg of zero length becomes a pure turn to that yaw.
+    """
+    sx, sy = start_xy
+    gx, gy = goal_xy
+    dx, dy = gx - sx, gy - sy
+    length = math.hypot(dx, dy)
+    if length < 1e-6:
+        if final_yaw_rad is None:
+            return FollowCommand(0.0, 0.0, "arrived", 0.0, 0.0, 0.0)
+        e = wrap_pi(final_yaw_rad - yaw_rad)
+        if abs(e) <= p.heading_tolerance_rad:
+            return FollowCommand(0.0, 0.0, "arrived", e, 0.0, 0.0)
+        return _turn(e, p, 0.0, 0.0)
+    ux, uy = dx / length, dy / length
+    heading = math.atan2(uy, ux)
+    # Along-track remaining and cross-track (positive: rover left of the line).
+    rx, ry = x_m - sx, y_m - sy
+    along = rx * ux + ry * uy
+    cross = -rx * uy + ry * ux
+    remaining = length - along
+    e = wrap_pi(heading - yaw_rad)
+    if remaining <= p.arrive_tolerance_m:
+        return FollowCommand(0.0, 0.0, "arrived", e, cross, remaining)
+    if (turning or abs(e) > math.radians(30.0)) and abs(e) > p.heading_tolerance_rad:
+        return _turn(e, p, cross, remaining)
+    # Steer back to the line: aim at the heading that closes the cross-track error.
+    v = min(p.max_speed_m_s, math.sqrt(2.0 * p.max_accel_m_s2 * max(remaining, 0.0)))
+    v = max(v, p.min_speed_m_s) * max(0.0, math.cos(e))
+    omega = p.k_heading * e - p.k_cross * cross * (1.0 if v >= 0 else -1.0)
+    omega = max(-p.max_turn_rate_rad_s, min(p.max_turn_rate_rad_s, omega))
+    left, right = _wheels(v, omega, p.track_m)
+    return FollowCommand(left, right, "drive", e, cross, remaining)
+
+
+def _turn(e: float, p: FollowParams, cross: float, remaining: float) -> FollowCommand:
+    omega = p.k_turn * e
+    mag = min(p.max_turn_rate_rad_s, max(p.min_turn_rate_rad_s, abs(omega)))
+    # Slow the last degrees so the spin does not overshoot the tolerance.
+    mag = min(mag, math.sqrt(2.0 * math.radians(120.0) * abs(e)))
+    omega = math.copysign(mag, e)
+    left, right = _wheels(0.0, omega, p.track_m)
+    return FollowCommand(left, right, "turn", e, cross, remaining)

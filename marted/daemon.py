@@ -1,0 +1,580 @@
+"""The daemon: one asyncio process, one task table, the rover's live state.
+
+:class:`Daemon` owns the estimates (attitude, pose, map) and the periodic tasks that keep them
+(see :meth:`Daemon.task_table`); the mission (:mod:`marted.mission`) drives it through a few
+primitives (zero the gyro, localize, sweep, plan, follow a path). Heavy work (localization,
+detection, planning) runs in an executor so it never delays the 16 ms attitude task; in the
+simulator it holds virtual time while it runs, so results do not depend on the host's speed.
+
+Safety: the drive task sends zero whenever any fault is active, the operator paused or
+e-stopped, or the mission's target is stale; the wheels' own deadman stops them if the daemon
+itself stops sending.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any, TypeVar
+
+import numpy as np
+import structlog
+
+from marted.arena import ArenaMap
+from marted.attitude import ahrs, sass, zeroing
+from marted.clock import Clock, hold_time
+from marted.config import Config, state_path
+from marted.control import FollowCommand, FollowParams, follow_step
+from marted.hal import DeviceError, Devices
+from marted.localization.matching import Fix, Localizer
+from marted.localization.tracker import PoseTracker
+from marted.messages import Attitude, DriveCommand, LidarScan, OccupancyGrid, Pose2D, Waypoint, WheelOdometry
+from marted.perception.detect import detect_sweep
+from marted.perception.grid import arena_grid, mark_detection
+from marted.perception.result import Detection, PerceptionError, arena_region
+from marted.perception.sweep import assemble_sweep, ground_range_pitches, pose_interpolator
+from marted.planning.planner import PlanningError, PlanResult
+from marted.planning.replan import Replanner
+from marted.planning.tiers import build_tier_maps
+from marted.sdnotify import Notifier
+from marted.tasks import TaskRunner, TaskSpec
+
+log = structlog.get_logger(__name__)
+
+T = TypeVar("T")
+_HISTORY = 2000  # poses and attitudes kept for sweep assembly (>= 10 s at 62.5 Hz)
+
+
+class MissionFault(Exception):
+    """Raised inside mission primitives when a fault or an operator stop interrupts them."""
+
+    def __init__(self, reasons: dict[str, str]) -> None:
+        self.reasons = dict(reasons)
+        super().__init__("; ".join(f"{k}: {v}" for k, v in sorted(reasons.items())) or "stopped")
+
+
+@dataclass
+class Leg:
+    start_xy: tuple[float, float]
+    goal_xy: tuple[float, float]
+    final_yaw_rad: float | None = None
+    turning: bool = True
+    done: asyncio.Event = field(default_factory=asyncio.Event)
+    last: FollowCommand | None = None
+
+
+@dataclass
+class Metrics:
+    """Figures the summary and the tests read."""
+
+    fixes: int = 0
+    fixes_rejected: int = 0
+    fix_errors_m: list[float] = field(default_factory=list)  # sim only: fix vs ground truth
+    track_errors_m: list[float] = field(default_factory=list)  # sim only: estimate vs truth at fixes
+    residual_tilt_rad: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
+    imu_samples: int = 0
+    imu_rejected: int = 0
+    sweeps: int = 0
+    plans: int = 0
+    replans: int = 0
+    planned_paths: list[list[tuple[float, float]]] = field(default_factory=list)
+    driven_xy: list[tuple[float, float]] = field(default_factory=list)
+    faults_seen: list[tuple[float, str, str]] = field(default_factory=list)
+
+
+class Daemon:
+    def __init__(self, config: Config, devices: Devices, clock: Clock, *, notifier: Notifier | None = None,
+                 recorder: Any = None) -> None:
+        self.config = config
+        self.devices = devices
+        self.clock = clock
+        self.notifier = notifier or Notifier({})
+        self.recorder = recorder
+        self.arena = ArenaMap.from_config(config.arena)
+        # Attitude.
+        self.ahrs_params = ahrs.AhrsParams.from_config(config.attitude, config.imu.data_interval_ms)
+        self.ahrs_state: ahrs.AhrsState | None = None
+        self.attitude: Attitude | None = None
+        self.attitudes: deque[Attitude] = deque(maxlen=_HISTORY)
+        self.last_imu_t_s = -math.inf
+        self._zeroing: list[Any] | None = None
+        self.calibration: zeroing.Calibration | None = None
+        # Gimbal.
+        self.sass = sass.GimbalRateLimiter(sass.SassParams.from_config(config))
+        self.offsets_changed_s = -math.inf  # when a sweep last moved the scan plane off level
+        # Pose.
+        self.localizer = Localizer(config)
+        self.tracker = PoseTracker(config)
+        self.poses: deque[Pose2D] = deque(maxlen=_HISTORY)
+        self._last_odom_t_s = -math.inf
+        self.odometry: WheelOdometry | None = None
+        # Map and plans.
+        self.base_grid = arena_grid(self.arena, config.perception.grid_resolution_m, config.arena.wall_thickness_m)
+        self.grid: OccupancyGrid = self.base_grid
+        self.detections: list[Detection] = []
+        self.replanner = Replanner(config.rover, config.planning)
+        self._turn_maps: tuple[OccupancyGrid, Any] | None = None
+        # Drive.
+        r = config.rover
+        self.follow_params = FollowParams(r.max_speed_m_s, r.max_accel_m_s2, math.radians(r.max_turn_rate_dps),
+                                          r.track_m)
+        self.leg: Leg | None = None
+        self.faults: dict[str, str] = {}
+        self.paused = False
+        self.estopped = False
+        self.last_command = DriveCommand(0.0, 0.0, 0.0)
+        # LIDAR acquisition.
+        self._scan_wanted = 0
+        self._scan_queue: asyncio.Queue[LidarScan] = asyncio.Queue()
+        self._scan_request = asyncio.Event()
+        self.metrics = Metrics()
+        self.state_name = "idle"
+        self.runner = TaskRunner(clock, self.task_table())
+        self._fault_listeners: list[Callable[[], None]] = []
+
+    # ------------------------------------------------------------------ the task table
+    def task_table(self) -> list[TaskSpec]:
+        t = self.config.tasks
+        return [
+            TaskSpec("attitude", 0.0, t.attitude_budget_ms, self._attitude_step),
+            TaskSpec("gimbal", t.gimbal_period_ms, t.gimbal_budget_ms, self._gimbal_step),
+            TaskSpec("lidar", 0.0, 30.0, self._lidar_step),
+            TaskSpec("drive", t.drive_period_ms, t.drive_budget_ms, self._drive_step),
+            TaskSpec("watchdog", t.watchdog_period_ms, 5.0, self._watchdog_step),
+        ]
+
+    async def start(self) -> None:
+        d = self.devices
+        for name, dev in (("imu", d.imu), ("gimbal", d.gimbal), ("lidar", d.lidar), ("drive", d.drive)):
+            await dev.start()
+            log.info("device_started", device=name, backend=type(dev).__name__)
+        self.runner.start()
+
+    async def stop(self) -> None:
+        """Stop the wheels, park the gimbal, stop every task and device (SIGTERM path)."""
+        self.leg = None
+        try:
+            await self.devices.drive.send(DriveCommand(self.clock.now_s(), 0.0, 0.0))
+        except DeviceError as err:
+            log.warning("stop_drive_failed", error=str(err))
+        await self.runner.stop()
+        try:
+            await self.devices.gimbal.park()
+        except DeviceError as err:
+            log.warning("park_failed", error=str(err))
+        for dev in (self.devices.lidar, self.devices.imu, self.devices.gimbal, self.devices.drive):
+            try:
+                await dev.stop()
+            except DeviceError as err:
+                log.warning("device_stop_failed", device=type(dev).__name__, error=str(err))
+
+    # ------------------------------------------------------------------ faults
+    def set_fault(self, name: str, reason: str) -> None:
+        if self.faults.get(name) != reason:
+            new = name not in self.faults
+            self.faults[name] = reason
+            if new:
+                self.metrics.faults_seen.append((self.clock.now_s(), name, reason))
+                log.warning("fault", fault=name, reason=reason)
+                self._record_state(f"fault {name}: {reason}")
+        if self.leg is not None:
+            self.leg.done.set()
+
+    def clear_fault(self, name: str) -> None:
+        if name in self.faults:
+            reason = self.faults.pop(name)
+            log.info("fault_cleared", fault=name, was=reason)
+            self._record_state(f"fault {name} cleared")
+
+    def check(self) -> None:
+        """Raise :class:`MissionFault` if the mission must not go on now."""
+        reasons = dict(self.faults)
+        if self.estopped:
+            reasons["estop"] = "emergency stop"
+        if self.paused:
+            reasons["paused"] = "paused by operator"
+        if reasons:
+            raise MissionFault(reasons)
+
+    def estop(self) -> None:
+        """Emergency stop: works in every state; the drive goes to zero at once."""
+        self.estopped = True
+        self.leg = None
+        log.warning("estop")
+        self.last_command = DriveCommand(self.clock.now_s(), 0.0, 0.0)
+        asyncio.get_running_loop().create_task(self.devices.drive.send(self.last_command))
+
+    # ------------------------------------------------------------------ periodic steps
+    async def _attitude_step(self) -> None:
+        try:
+            sample = await self.devices.imu.read()
+        except DeviceError as err:
+            self.set_fault("imu", str(err))
+            await asyncio.sleep(0.1)
+            return
+        if "imu" in self.faults:
+            self.clear_fault("imu")
+        self.last_imu_t_s = sample.t_s
+        self.metrics.imu_samples += 1
+        if self.recorder is not None:
+            self.recorder.imu(sample)
+        if self._zeroing is not None:
+            self._zeroing.append(sample)
+        state = self.ahrs_state
+        if state is None:
+            return
+        odo = self.odometry
+        # Forward speed from the wheels lets the AHRS remove the centripetal acceleration of
+        # turns before it trusts gravity (fused mode; thesis mode ignores it).
+        speed = None if odo is None or sample.t_s - odo.t_s > 0.2 else 0.5 * (odo.left_m_s + odo.right_m_s)
+        new = ahrs.update(state, sample, self.ahrs_params, speed)
+        if new.rejected != state.rejected:
+            self.metrics.imu_rejected += 1
+        self.ahrs_state = new
+        att = ahrs.to_attitude(new, sample.t_s, self.ahrs_params)
+        self.attitude = att
+        self.attitudes.append(att)
+
+    async def _gimbal_step(self) -> None:
+        att, st = self.attitude, self.ahrs_state
+        if att is None or st is None:
+            return
+        cmd = self.sass.update(self.clock.now_s(), att.roll_rad, att.pitch_rad, st.rate_rad_s)
+        self.metrics.residual_tilt_rad.append(cmd.residual_tilt_rad)
+        try:
+            await self.devices.gimbal.set_target(cmd.roll_rad, cmd.pitch_rad)
+        except DeviceError as err:
+            self.set_fault("gimbal", str(err))
+            return
+        if "gimbal" in self.faults:
+            self.clear_fault("gimbal")
+        if self.recorder is not None:
+            self.recorder.gimbal(self.devices.gimbal.state())
+
+    async def _lidar_step(self) -> None:
+        if self._scan_wanted <= 0:
+            self._scan_request.clear()
+            await self._scan_request.wait()
+            return
+        try:
+            scan = await self.devices.lidar.scan()
+        except DeviceError as err:
+            self.set_fault("lidar", str(err))
+            await asyncio.sleep(0.1)
+            return
+        if "lidar" in self.faults:
+            self.clear_fault("lidar")
+        if self.config.backends.lidar != "sim":
+            # The real sensor knows nothing of the gimbal: stamp the scan with the servo angles.
+            g = self.devices.gimbal.state()
+            scan = replace(scan, gimbal_roll_rad=g.roll_rad, gimbal_pitch_rad=g.pitch_rad)
+        if self.recorder is not None:
+            self.recorder.scan(scan)
+        self._scan_wanted -= 1
+        self._scan_queue.put_nowait(scan)
+
+    async def _drive_step(self) -> None:
+        now = self.clock.now_s()
+        odom = self.devices.drive.odometry()
+        if odom.t_s > self._last_odom_t_s:
+            self._last_odom_t_s = odom.t_s
+            self.odometry = odom
+            # The turn between odometry samples comes from the AHRS (eq. 20 integration),
+            # the travel from the wheels.
+            self.tracker.on_odometry(odom, self.attitude.yaw_rad if self.attitude is not None else None)
+            if self.recorder is not None:
+                self.recorder.odometry(odom)
+        pose = self.tracker.pose()
+        if pose is not None:
+            self.poses.append(replace(pose, t_s=now))
+            if self.recorder is not None:
+                self.recorder.pose(pose)
+        left = right = 0.0
+        leg = self.leg
+        blocked = bool(self.faults) or self.paused or self.estopped
+        if leg is not None and pose is not None and not blocked and not leg.done.is_set():
+            cmd = follow_step(pose.x_m, pose.y_m, pose.yaw_rad, leg.start_xy, leg.goal_xy, self.follow_params,
+                              leg.turning, leg.final_yaw_rad)
+            leg.last = cmd
+            if cmd.mode == "drive":
+                leg.turning = False
+            if cmd.mode == "arrived":
+                leg.done.set()
+            else:
+                left, right = cmd.left_m_s, cmd.right_m_s
+        command = DriveCommand(now, left, right)
+        self.last_command = command
+        try:
+            await self.devices.drive.send(command)
+        except DeviceError as err:
+            self.set_fault("drive", str(err))
+            return
+        if self.recorder is not None:
+            self.recorder.drive(command)
+
+    async def _watchdog_step(self) -> None:
+        now = self.clock.now_s()
+        stale_s = self.config.imu.stale_after_ms / 1000.0
+        if self.last_imu_t_s > -math.inf and now - self.last_imu_t_s > stale_s and "imu" not in self.faults:
+            self.set_fault("imu", f"no IMU sample for {1000 * (now - self.last_imu_t_s):.0f} ms")
+        faults = self.odometry.faults if self.odometry is not None else ()
+        if faults:
+            self.set_fault("drive", ", ".join(faults))
+        elif "drive" in self.faults:
+            self.clear_fault("drive")
+        if self.runner.healthy(now) and "imu" not in self.faults:
+            self.notifier.watchdog()
+
+    # ------------------------------------------------------------------ helpers for the mission
+    async def offload(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run ``fn`` in the executor; virtual time holds still while it runs."""
+        loop = asyncio.get_running_loop()
+        with hold_time(loop):
+            return await loop.run_in_executor(None, fn, *args)
+
+    async def wait(self, duration_s: float, *, check: bool = True) -> None:
+        end = self.clock.now_s() + duration_s
+        while True:
+            if check:
+                self.check()
+            left = end - self.clock.now_s()
+            if left <= 0:
+                return
+            await asyncio.sleep(min(left, 0.1))
+
+    def _record_state(self, detail: str) -> None:
+        if self.recorder is not None:
+            self.recorder.state(self.clock.now_s(), self.state_name, detail)
+
+    def set_state(self, name: str, detail: str = "") -> None:
+        self.state_name = name
+        log.info("mission_state", state=name, detail=detail)
+        self.notifier.status(f"{name}{': ' + detail if detail else ''}")
+        self._record_state(detail)
+
+    async def stop_wheels(self, settle_s: float = 0.3) -> None:
+        self.leg = None
+        await self.wait(settle_s, check=False)
+
+    # ------------------------------------------------------------------ mission primitives
+    async def zero_gyro(self) -> zeroing.Calibration:
+        """Zero the gyro and average gravity over the window (rover still), then (re)start the AHRS.
+
+        On a recalibration stop the current yaw is kept: gravity says nothing about yaw.
+        """
+        await self.stop_wheels(0.5)
+        self.check()
+        yaw = self.attitude.yaw_rad if self.attitude is not None else 0.0
+        await self.devices.imu.zero_gyro()
+        self._zeroing = []
+        try:
+            await self.wait(self.config.attitude.zeroing_window_s)
+            samples, self._zeroing = self._zeroing, None
+        finally:
+            self._zeroing = None
+        cal = zeroing.calibrate(samples, self.config.attitude, self.clock.now_s(), device_zeroed=True)
+        self.calibration = cal
+        last = samples[-1]
+        self.ahrs_state = ahrs.initial_state(
+            self.ahrs_params, cal.gravity_g, cal.gyro_bias_dps, cal.samples, cal.window_s, yaw, last.device_t_ms)
+        try:
+            zeroing.write_calibration(state_path(self.config, self.config.attitude.calibration_path), cal)
+        except OSError as err:
+            log.warning("calibration_not_saved", error=str(err))
+        log.info("gyro_zeroed", roll_deg=round(math.degrees(cal.roll_rad), 3),
+                 pitch_deg=round(math.degrees(cal.pitch_rad), 3))
+        return cal
+
+    async def take_scans(self, count: int, *, timeout_s: float = 2.0) -> list[LidarScan]:
+        """The next ``count`` scans taken from now on."""
+        while not self._scan_queue.empty():
+            self._scan_queue.get_nowait()
+        self._scan_wanted = count
+        self._scan_request.set()
+        scans: list[LidarScan] = []
+        try:
+            while len(scans) < count:
+                self.check()
+                try:
+                    scans.append(await asyncio.wait_for(self._scan_queue.get(), timeout_s))
+                except TimeoutError:
+                    self.set_fault("lidar", f"no scan for {timeout_s:.1f} s")
+                    self.check()
+        finally:
+            self._scan_wanted = 0
+        return scans
+
+    def set_gimbal_offsets(self, roll_rad: float, pitch_rad: float) -> None:
+        """User offsets from level (thesis 2.3.2): sweeps tilt the scan plane with these."""
+        if (roll_rad, pitch_rad) != (self.sass.roll_off_rad, self.sass.pitch_off_rad):
+            self.offsets_changed_s = self.clock.now_s()
+        self.sass.set_offsets(roll_rad, pitch_rad)
+
+    @property
+    def level_intended(self) -> bool:
+        """The scan plane should be level now (no offsets, and the servos had time to get there)."""
+        return (self.sass.roll_off_rad == 0.0 and self.sass.pitch_off_rad == 0.0
+                and self.clock.now_s() - self.offsets_changed_s > 0.5)
+
+    async def level_gimbal(self, settle_s: float = 0.3) -> None:
+        self.set_gimbal_offsets(0.0, 0.0)
+        await self.wait(settle_s)
+
+    async def localize(self, *, initial: bool) -> Fix:
+        """Stop, level the LIDAR, take one scan and fix the pose (thesis 3.2)."""
+        await self.stop_wheels()
+        await self.level_gimbal()
+        scan = (await self.take_scans(1))[0]
+        hint = None if initial else self.tracker.yaw_hint_rad()
+        fix = await self.offload(lambda: self.localizer.fix_scan(scan, initial=initial, yaw_hint_rad=hint))
+        if not fix.ok:
+            log.warning("no_fix", reason=fix.reason)
+            return fix
+        self.metrics.fixes += 1
+        truth = self._sensor_truth(scan.t_s)
+        if truth is not None:
+            self.metrics.fix_errors_m.append(math.hypot(fix.x_m - truth[0], fix.y_m - truth[1]))
+        before = self.tracker.pose()
+        if initial or self.tracker.state is None:
+            self.tracker.initialize(fix, self.clock.now_s(),
+                                    self.attitude.yaw_rad if self.attitude is not None else None)
+            decision_ok = True
+        else:
+            decision = self.tracker.on_fix(fix, self.clock.now_s())
+            decision_ok = decision.accepted
+            if not decision.accepted:
+                self.metrics.fixes_rejected += 1
+                log.warning("fix_rejected", reason=decision.reason)
+        after = self.tracker.pose()
+        if self.devices.rig is not None and after is not None:
+            tr = self.devices.rig.truth()
+            self.metrics.track_errors_m.append(math.hypot(after.x_m - tr.x_m, after.y_m - tr.y_m))
+        log.info("fix", x_m=round(fix.x_m, 3), y_m=round(fix.y_m, 3), yaw_deg=round(math.degrees(fix.yaw_rad), 2),
+                 accepted=decision_ok, moved_m=None if before is None or after is None else
+                 round(math.hypot(after.x_m - before.x_m, after.y_m - before.y_m), 3))
+        return fix
+
+    def _sensor_truth(self, t_s: float) -> tuple[float, float] | None:
+        rig = self.devices.rig
+        if rig is None:
+            return None
+        _, p = rig.sensor_pose_at(t_s)
+        return float(p[0]), float(p[1])
+
+    def sweep_pitches_rad(self) -> list[float]:
+        """Gimbal pitch offsets of one sweep (positive: beam down), far ground first."""
+        cfg = self.config.sass
+        if cfg.sweep_spacing == "ground_range":
+            pitches = ground_range_pitches(self.config.rover.lidar_height_m, cfg.sweep_near_m, cfg.sweep_far_m,
+                                           cfg.sweep_scans)
+            return [float(p) for p in pitches[::-1]]
+        top, bottom = math.radians(cfg.sweep_max_pitch_deg), math.radians(cfg.sweep_min_pitch_deg)
+        n = cfg.sweep_scans
+        return [-(top + (bottom - top) * k / (n - 1)) for k in range(n)]
+
+    async def sweep(self) -> Detection | None:
+        """Stop, pitch the LIDAR through the sweep, detect obstacles, merge them into the map (thesis 4.2)."""
+        await self.stop_wheels()
+        pitches = self.sweep_pitches_rad()
+        self.set_gimbal_offsets(0.0, pitches[0])
+        await self.wait(0.3)
+        # One offset per scan period; each scan carries the gimbal angles at its own time, so
+        # the servo lag does not matter for assembly.
+        scans_task = asyncio.ensure_future(self.take_scans(len(pitches)))
+        try:
+            for pitch in pitches:
+                self.set_gimbal_offsets(0.0, pitch)
+                await asyncio.sleep(0.025)
+            scans = await scans_task
+        finally:
+            if not scans_task.done():
+                scans_task.cancel()
+            self.set_gimbal_offsets(0.0, 0.0)
+        poses = list(self.poses)
+        atts = list(self.attitudes)
+        if not poses or not atts:
+            return None
+        pose_at = pose_interpolator(poses, atts)
+        region = arena_region(self.arena.length_m, self.arena.width_m, 0.15)
+
+        def work() -> Detection:
+            sweep = assemble_sweep(scans, pose_at, self.config.rover)
+            return detect_sweep(sweep, self.config.perception, region)
+
+        try:
+            detection = await self.offload(work)
+        except PerceptionError as err:
+            log.warning("sweep_failed", error=str(err))
+            return None
+        self.metrics.sweeps += 1
+        self.detections.append(detection)
+        self.grid = mark_detection(self.grid, detection)
+        if self.recorder is not None:
+            self.recorder.obstacles(self.clock.now_s(), detection.obstacles)
+            self.recorder.grid(self.grid)
+        log.info("sweep", obstacles=len(detection.obstacles),
+                 rocks=len(detection.rocks), craters=len(detection.craters))
+        return detection
+
+    async def plan(self, goal_xy: tuple[float, float], goal_yaw_rad: float | None = None) -> PlanResult:
+        pose = self.tracker.pose()
+        if pose is None:
+            raise MissionFault({"pose": "no pose to plan from"})
+        start = Waypoint(pose.x_m, pose.y_m, pose.yaw_rad)
+        try:
+            result = await self.offload(self.replanner.plan, self.grid, start, goal_xy, goal_yaw_rad)
+        except PlanningError as err:
+            return PlanResult(False, 0, (), 0.0, 0, 0.0, 0, str(err))
+        self.metrics.plans += 1
+        if result.ok:
+            self.metrics.planned_paths.append([(w.x_m, w.y_m) for w in result.waypoints])
+            if self.recorder is not None:
+                self.recorder.plan(self.clock.now_s(), result.waypoints)
+        return result
+
+    async def drive_leg(self, start_xy: tuple[float, float], goal_xy: tuple[float, float],
+                        final_yaw_rad: float | None = None, timeout_s: float = 60.0) -> None:
+        """Turn toward ``goal_xy`` and drive there (or only turn to ``final_yaw_rad``)."""
+        leg = Leg(start_xy, goal_xy, final_yaw_rad)
+        self.leg = leg
+        try:
+            try:
+                await asyncio.wait_for(leg.done.wait(), timeout_s)
+            except TimeoutError:
+                self.set_fault("drive", f"leg to {goal_xy} not reached in {timeout_s:.0f} s")
+            self.check()
+        finally:
+            if self.leg is leg:
+                self.leg = None
+
+    async def turn_to(self, yaw_rad: float) -> None:
+        pose = self.tracker.pose()
+        if pose is None:
+            raise MissionFault({"pose": "no pose to turn from"})
+        await self.drive_leg((pose.x_m, pose.y_m), (pose.x_m, pose.y_m), yaw_rad, timeout_s=30.0)
+
+    def can_turn_at(self, x_m: float, y_m: float) -> bool:
+        """Whether the rover may turn in place here on the current map (tier-1 Turn Grid)."""
+        if self._turn_maps is None or self._turn_maps[0] is not self.grid:
+            self._turn_maps = (self.grid, build_tier_maps(self.grid, 1, self.config.rover, self.config.planning))
+        r, c = self.grid.cell_of(x_m, y_m)
+        free = self._turn_maps[1].turn_free
+        return 0 <= r < free.shape[0] and 0 <= c < free.shape[1] and bool(free[r, c])
+
+    def pose(self) -> Pose2D:
+        p = self.tracker.pose()
+        if p is None:
+            raise MissionFault({"pose": "not localized"})
+        return p
+
+    def warm_up(self) -> None:
+        """Compile every numba kernel before READY (first calls would otherwise take seconds)."""
+        from marted.planning.planner import warm_up as planning_warm_up
+
+        planning_warm_up()
+        angles = -3 * np.pi / 4 + np.arange(1081) * (2 * np.pi / 1440)
+        ranges = np.full(1081, 2.0)
+        self.localizer.fix(angles, ranges, initial=True)

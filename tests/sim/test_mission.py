@@ -1,0 +1,116 @@
+"""Whole missions: the daemon's own code on the simulated rover, in virtual time.
+
+Each mission is scored against the simulator's ground truth (collisions, fix errors). Seeds
+and durations are chosen to keep this file near a minute; ``marted sim --runs 200`` is the
+campaign.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import pytest
+
+from marted import clock
+from marted.config import Box, Config, load
+from marted.daemon import Daemon
+from marted.sim.rig import SimRig
+from marted.simrun import SimOutcome, run_mission
+
+
+def _config(seed: int, **updates: dict[str, object]) -> Config:
+    base = load("configs/sim.toml")
+    return base.with_updates(sim={"seed": seed}, **updates)
+
+
+def _run(config: Config, hook=None) -> SimOutcome:  # type: ignore[no-untyped-def]
+    return clock.run(run_mission(config, hook=hook), virtual=True)
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_full_mission_digs_and_dumps_without_collision(seed: int) -> None:
+    out = _run(_config(seed))
+    s = out.summary
+    assert s["collisions"] == 0, s["collision_events"]
+    assert s["cycles"] >= 2
+    assert s["success"] is True
+    assert 400.0 < s["mission_s"] <= 600.0
+    # Every fix against ground truth, and the tracked pose at each fix.
+    assert s["max_localization_error_m"] < 0.025
+    assert s["max_tracking_error_m"] < 0.20
+    assert s["fixes_rejected"] <= 0.1 * s["fixes"]
+    assert s["sim_s"] == pytest.approx(s["mission_s"], abs=1.0)
+    assert s["imu_samples"] >= 0.95 * s["sim_s"] / 0.016
+
+
+def _reasons(out: SimOutcome) -> str:
+    return " | ".join(r for _, r in out.mission.safe_stops)
+
+
+def test_imu_detach_stops_safely_and_recovers() -> None:
+    out = _run(_config(3, mission={"duration_s": 200.0},
+                       sim={"seed": 3, "faults": {"imu_detach_at_s": 40.0, "imu_reattach_after_s": 4.0}}))
+    assert "imu" in _reasons(out)
+    assert out.mission.recoveries >= 1
+    assert out.summary["collisions"] == 0
+    assert out.mission.cycles >= 1
+    # The rover stood still while the IMU was away.
+    assert any(name == "imu" for _, name, _ in out.daemon.metrics.faults_seen)
+
+
+def test_lidar_disconnect_stops_safely_and_recovers() -> None:
+    out = _run(_config(4, mission={"duration_s": 200.0},
+                       sim={"seed": 4, "faults": {"lidar_disconnect_at_s": 8.0, "lidar_reconnect_after_s": 3.0}}))
+    assert "lidar" in _reasons(out)
+    assert out.mission.recoveries >= 1
+    assert out.summary["collisions"] == 0
+    assert out.mission.cycles >= 1
+
+
+def test_can_silence_stops_the_wheels_and_recovers() -> None:
+    samples: list[tuple[float, float]] = []
+
+    async def watch(d: Daemon, rig: SimRig) -> None:
+        while True:
+            await asyncio.sleep(0.05)
+            samples.append((d.clock.now_s(), abs(rig.truth().v_m_s) + abs(rig.truth().omega_rad_s)))
+
+    out = _run(_config(6, mission={"duration_s": 200.0},
+                       sim={"seed": 6, "faults": {"can_silence_at_s": 30.0, "can_silence_for_s": 3.0}}), watch)
+    assert "drive" in _reasons(out)
+    assert out.mission.recoveries >= 1
+    assert out.summary["collisions"] == 0
+    # Wheels at rest from 0.5 s into the silence until it ends (deadman plus braking).
+    during = [m for t, m in samples if 30.5 <= t <= 33.0]
+    assert during and max(during) < 1e-6
+
+
+def test_no_path_is_a_safe_stop_with_the_reason() -> None:
+    # An unmapped barrier across the whole obstacle area: the sweeps see it, no tier gets past.
+    wall = Box(x_min_m=2.6, x_max_m=2.75, y_min_m=0.0, y_max_m=3.78, height_m=0.3)
+    out = _run(_config(1, mission={"duration_s": 200.0}, sim={"seed": 1, "unmapped_boxes": (wall.model_dump(),)}))
+    assert out.summary["collisions"] == 0
+    assert out.mission.cycles == 0
+    assert out.mission.ended.startswith("aborted: no path")
+    assert "no path" in _reasons(out)
+
+
+def test_estop_stops_the_drive_within_one_drive_period() -> None:
+    seen: dict[str, float] = {}
+
+    async def press(d: Daemon, rig: SimRig) -> None:
+        # Wait until the rover is driving, then press e-stop.
+        while abs(rig.truth().v_m_s) < 0.2:  # noqa: ASYNC110 (polling the simulated body)
+            await asyncio.sleep(0.01)
+        seen["t"] = d.clock.now_s()
+        d.estop()
+        await asyncio.sleep(d.config.tasks.drive_period_ms / 1000.0)
+        target = rig.drive.target(d.clock.now_s())
+        seen["left"], seen["right"] = target.left_m_s, target.right_m_s
+
+    out = _run(_config(2, mission={"duration_s": 120.0}), press)
+    assert "t" in seen
+    assert seen["left"] == 0.0 and seen["right"] == 0.0
+    assert out.mission.ended == "aborted: emergency stop"
+    assert math.isfinite(out.summary["mission_s"])
