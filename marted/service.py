@@ -20,10 +20,95 @@ from marted.clock import LoopClock
 from marted.config import Config
 from marted.daemon import Daemon
 from marted.hal import DeviceError, MartedError, open_devices
-from marted.mission import Mission
+from marted.io.recorder import Recorder
+from marted.mission import Mission, MissionResult
+from marted.operator.protocol import Command, Outcome, Telemetry
 from marted.sdnotify import Notifier
 
 log = structlog.get_logger(__name__)
+
+
+def _open_recorder(config: Config, clock: LoopClock) -> Recorder | None:
+    if not config.recording.enabled:
+        return None
+    recorder = Recorder(config, clock)
+    try:
+        recorder.open()
+    except MartedError as err:
+        # Flying without a recorder beats not flying: log it loudly and go on.
+        log.error("recording_disabled", error=str(err))
+        return None
+    recorder.attach_structlog()
+    if config.live.enabled:
+        from marted.live import LiveServer
+
+        live = LiveServer(config)
+        try:
+            live.start()
+            recorder.add_sink(live)
+        except MartedError as err:
+            log.error("live_view_failed", error=str(err))
+    return recorder
+
+
+class MissionControl:
+    """The operator's commands applied to the daemon and its mission (every state handles e-stop)."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.daemon = daemon
+        self.mission: Mission | None = None
+        self.task: asyncio.Task[MissionResult] | None = None
+
+    def start(self) -> bool:
+        if self.task is not None and not self.task.done():
+            return False
+        if self.daemon.estopped:
+            return False
+        self.mission = Mission(self.daemon)
+        self.task = asyncio.get_running_loop().create_task(self.mission.run(), name="marted.mission")
+        return True
+
+    def on_command(self, command: Command) -> Outcome:
+        d = self.daemon
+        if command == Command.ESTOP:
+            d.estop()
+            return Outcome.ACCEPTED
+        if command == Command.START:
+            return Outcome.ACCEPTED if self.start() else Outcome.REFUSED
+        if command == Command.PAUSE:
+            d.paused = True
+            return Outcome.ACCEPTED
+        if command == Command.RESUME:
+            if d.estopped:
+                return Outcome.REFUSED
+            d.paused = False
+            return Outcome.ACCEPTED
+        if command == Command.ABORT:
+            if self.mission is None:
+                return Outcome.REFUSED
+            self.mission.aborted = True
+            d.paused = True  # interrupts the current step; the mission then ends
+            return Outcome.ACCEPTED
+        return Outcome.ACCEPTED  # STATUS: the link answers with telemetry
+
+    def telemetry(self) -> Telemetry:
+        d = self.daemon
+        pose = d.tracker.pose()
+        result = self.mission.result if self.mission is not None else None
+        elapsed = self.mission.elapsed_s() if self.mission is not None and self.task is not None else 0.0
+        duration = d.config.mission.duration_s
+        return Telemetry(
+            mission_s=elapsed, state=d.state_name,
+            x_m=pose.x_m if pose else 0.0, y_m=pose.y_m if pose else 0.0, yaw_rad=pose.yaw_rad if pose else 0.0,
+            progress=min(1.0, elapsed / duration), loads=result.cycles if result else 0,
+            pose_valid=pose is not None, estopped=d.estopped, paused=d.paused,
+            recording=d.recorder is not None)
+
+    async def cancel(self) -> None:
+        if self.task is not None and not self.task.done():
+            self.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self.task
 
 
 async def serve(config: Config, *, start_mission: bool = True, notifier: Notifier | None = None,
@@ -36,9 +121,10 @@ async def serve(config: Config, *, start_mission: bool = True, notifier: Notifie
         loop.add_signal_handler(sig, stop.set)
     try:
         notifier.status("opening devices")
+        recorder = _open_recorder(config, clock)
         try:
             devices = open_devices(config, clock)
-            daemon = Daemon(config, devices, clock, notifier=notifier)
+            daemon = Daemon(config, devices, clock, notifier=notifier, recorder=recorder)
             notifier.status("warming compiled kernels")
             await loop.run_in_executor(None, daemon.warm_up)
             await daemon.start()
@@ -46,31 +132,40 @@ async def serve(config: Config, *, start_mission: bool = True, notifier: Notifie
             log.error("startup_failed", error=str(err))
             notifier.status(f"startup failed: {err}")
             return 1
+        run = MissionControl(daemon)
+        link = None
+        if config.operator.enabled:
+            from marted.operator.link import OperatorLink
+
+            link = OperatorLink(config, clock, run.on_command, run.telemetry)
+            try:
+                await link.start()
+            except MartedError as err:
+                log.error("operator_link_failed", error=str(err))
+                link = None
         notifier.ready("devices up, kernels warm")
-        log.info("ready", backends=config.backends.model_dump())
-        mission_task: asyncio.Task[object] | None = None
-        if start_mission:
-            mission_task = asyncio.create_task(Mission(daemon).run(), name="marted.mission")
-        stopper: asyncio.Task[object] = asyncio.create_task(stop.wait(), name="marted.stop")
-        waiters: set[asyncio.Task[object]] = {stopper}
-        if mission_task is not None:
-            waiters.add(mission_task)
-        done, _ = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
-        if mission_task is not None and mission_task in done and not stop.is_set():
-            log.info("mission_finished", result=str(mission_task.result()))
-            notifier.status("mission finished; idle")
-            await stop.wait()
+        log.info("ready", backends=config.backends.model_dump(), operator=link is not None)
+        telemetry = asyncio.create_task(link.run_telemetry(), name="marted.telemetry") if link else None
+        # With an operator link the command center says when the run starts; without one the
+        # mission starts as soon as the daemon is ready.
+        if start_mission and link is None:
+            run.start()
+        await stop.wait()
         notifier.stopping()
         log.info("stopping")
-        for task in (mission_task, stopper):
-            if task is not None and not task.done():
-                task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await task
+        await run.cancel()
+        if telemetry is not None:
+            telemetry.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await telemetry
+        if link is not None:
+            await link.stop()
         await daemon.stop()
         log.info("stopped")
         return 0
     finally:
+        if recorder is not None:
+            recorder.close()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.remove_signal_handler(sig)
         for handler in logging.getLogger().handlers:

@@ -45,7 +45,8 @@ def _true_scan_tilt_deg(rig: SimRig, t_s: float) -> float:
 
 
 async def run_mission(config: Config, *, through_emulators: bool = False,
-                      hook: Callable[[Daemon, SimRig], Coroutine[Any, Any, None]] | None = None) -> SimOutcome:
+                      hook: Callable[[Daemon, SimRig], Coroutine[Any, Any, None]] | None = None,
+                      record_dir: Path | None = None) -> SimOutcome:
     """Run one mission on the running loop (virtual or real time) and score it.
 
     ``hook`` runs beside the mission (tests use it to press e-stop or watch the drive).
@@ -60,7 +61,14 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         stack = EmulatorStack(config, clock, rig)
         config = await stack.start()
     devices = open_devices(config, clock, rig)
-    daemon = Daemon(config, devices, clock)
+    recorder = None
+    if record_dir is not None:
+        from marted.io.recorder import Recorder
+
+        recorder = Recorder(config, clock, out_dir=record_dir)
+        recorder.open()
+        recorder.attach_structlog()
+    daemon = Daemon(config, devices, clock, recorder=recorder)
     daemon.warm_up()
     driven: list[tuple[float, float]] = []
     tilts: list[float] = []
@@ -72,6 +80,8 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
             await asyncio.sleep(0.25)
             s = rig.truth()
             driven.append((s.x_m, s.y_m))
+            if recorder is not None:
+                recorder.truth(clock.now_s(), s.x_m, s.y_m, s.yaw_rad, s.roll_rad, s.pitch_rad)
             if daemon.level_intended:
                 tilts.append(_true_scan_tilt_deg(rig, clock.now_s()))
 
@@ -91,6 +101,8 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         await daemon.stop()
         if stack is not None:
             await stack.stop()
+        if recorder is not None:
+            recorder.close()
     wall_s = time.perf_counter() - wall0
     m = daemon.metrics
     collisions = [{"t_s": round(c.t_s - t0, 2), "kind": c.kind, "x_m": round(c.x_m, 3), "y_m": round(c.y_m, 3)}
@@ -118,6 +130,7 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         "task_overruns": {k: v.overruns for k, v in daemon.runner.stats.items()},
         "seed": config.sim.seed,
         "through_emulators": through_emulators,
+        "recording": list(recorder.stats().files) if recorder is not None else [],
         "sim_s": round(clock.now_s() - t0, 2),
         "wall_s": round(wall_s, 2),
     }

@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="real drivers against the SCIP 2.0 emulator and the CAN controller node")
     parser.add_argument("--duration-s", type=float, default=None, help="mission length (default: mission.duration_s)")
     parser.add_argument("--quiet", action="store_true", help="only the summary (no state lines)")
+    parser.add_argument("--no-record", action="store_true", help="do not write the MCAP flight recording")
 
 
 def _progress(done: int, total: int, ok: int, width: int = 30) -> str:
@@ -48,9 +49,12 @@ def run(args: argparse.Namespace) -> int:
         config = base.with_updates(**updates)
         # The CAN driver's reader thread needs a moment of real time to hand frames over.
         grace_s = 0.002 if args.through_emulators else 0.0
-        outcome = clock.run(run_mission(config, through_emulators=args.through_emulators),
-                            virtual=not args.realtime, real_io_grace_s=grace_s)
         run_dir = out if args.runs == 1 else out / f"seed{seed:04d}"
+        # Campaigns skip the recording unless asked: 200 missions of MCAP is a lot of disk.
+        record = not args.no_record and args.runs == 1
+        outcome = clock.run(run_mission(config, through_emulators=args.through_emulators,
+                                        record_dir=run_dir / "recording" if record else None),
+                            virtual=not args.realtime, real_io_grace_s=grace_s)
         write_outputs(outcome, run_dir)
         summaries.append(outcome.summary)
         if args.runs > 1:

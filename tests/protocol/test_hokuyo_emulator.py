@@ -405,7 +405,9 @@ async def test_steps_outside_the_sensor_range_are_refused() -> None:
 
 async def test_cli_lidar_emulator_serves_the_simulated_arena(tmp_path: Path) -> None:
     cfg = tmp_path / "bench.toml"
-    cfg.write_text("[sim]\nseed = 3\n", encoding="utf-8")
+    # Flat floor: the rover stands level, so every level beam meets a wall (on undulations the
+    # standalone emulator has no gimbal levelling and some beams pass over the walls).
+    cfg.write_text("[sim]\nseed = 3\n[sim.terrain]\nundulation_amplitude_m = 0.0\n", encoding="utf-8")
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "marted.cli", "lidar-emulator", "--port", "0", "--config", str(cfg),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"})

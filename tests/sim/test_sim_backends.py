@@ -266,14 +266,16 @@ def test_same_seed_same_run_and_start_pose_rules() -> None:
     a, b = run(main(), virtual=True), run(main(), virtual=True)
     assert a[0] == b[0] and a[2] == b[2]
     assert np.array_equal(a[1], b[1], equal_nan=True)
-    # Random start: inside the starting zone, a cardinal heading, the footprint inside with margin.
+    # Random start: inside the starting zone, a cardinal heading, room to turn in place (the
+    # half-diagonal of the footprint) plus the margin from every wall and the zone's end.
     rng = np.random.default_rng(0)
+    turn_r = 0.5 * math.hypot(cfg.rover.length_m, cfg.rover.width_m)
+    margin = cfg.sim.start.margin_m
     for _ in range(200):
         x, y, yaw = start_pose(cfg, rng)
         assert math.remainder(yaw, math.pi / 2) == pytest.approx(0.0, abs=1e-12)
-        hx, hy = (0.55, 0.35) if abs(math.cos(yaw)) > 0.5 else (0.35, 0.55)
-        assert hx + 0.05 - 1e-9 <= x <= cfg.arena.start_zone_end_m - hx - 0.05 + 1e-9
-        assert hy + 0.05 - 1e-9 <= y <= cfg.arena.width_m - hy - 0.05 + 1e-9
+        assert turn_r + margin - 1e-9 <= x <= cfg.arena.start_zone_end_m - turn_r - margin + 1e-9
+        assert turn_r + margin - 1e-9 <= y <= cfg.arena.width_m - turn_r - margin + 1e-9
     with pytest.raises(ConfigError, match=r"sim.start.x_m: the footprint must lie inside the arena"):
         start_pose(Config().with_updates(sim={"start": {"x_m": 0.2, "yaw_deg": 0.0}}), rng)
 
@@ -331,7 +333,9 @@ def test_collisions_are_recorded_by_the_rig() -> None:
 
     events = run(main(), virtual=True)
     assert [(e.kind, e.detail) for e in events] == [("wall", "wall:far")]
-    assert 0.5 < events[0].t_s < 1.5
+    # The front bumper (length/2 ahead of the body origin) reaches the far wall at 0.3 m/s.
+    gap_m = cfg.arena.length_m - 6.5 - cfg.rover.length_m / 2
+    assert gap_m / 0.3 < events[0].t_s < gap_m / 0.3 + 0.5
 
 
 def test_stop_while_a_reader_waits_ends_the_read() -> None:

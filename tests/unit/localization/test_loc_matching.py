@@ -58,7 +58,9 @@ def test_scene_really_has_gap_pillar_and_dust(scene: Scene) -> None:
     assert np.isnan(ranges[ahead]).mean() > 0.9
     # Looking at the pillar (x 5.10-5.40, y 0.06-0.36) along the right wall.
     angles, ranges = scene.scan(np.array([3.5, 0.21, 0.0]), rng)
-    assert np.nanmedian(ranges[np.abs(angles) < math.radians(1)]) == pytest.approx(5.10 - 3.9, abs=0.03)
+    # The pose is the body's; the sensor sits lidar_forward_m ahead of it.
+    sensor_x = 3.5 + scene.config.rover.lidar_forward_m
+    assert np.nanmedian(ranges[np.abs(angles) < math.radians(1)]) == pytest.approx(5.10 - sensor_x, abs=0.03)
     # Dust: 2 % of beams, half lost (measurement error), half short spurious returns.
     clear = Scene(campaign_config().with_updates(sim={"lidar": {"dust_dropout": 0.0}}))
     body = np.array([3.7, 1.9, 0.0])
