@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 CASE_MODULES: tuple[str, ...] = (
+    "marted.bench.cases_mission",
     "marted.bench.cases_hokuyo",
     "marted.bench.cases_can",
     "marted.bench.cases_sim",
@@ -39,6 +40,9 @@ class BenchCase:
     repeats: int = 50
     goal: float | None = None  # the goal for the median, in ``unit``
     note: str = ""
+    # For figures that are not call durations (e.g. task lateness during a real-time run):
+    # ``setup()`` returns a callable producing the samples, already in ``unit``.
+    samples: bool = False
 
 
 def all_cases() -> list[BenchCase]:
@@ -68,14 +72,20 @@ def _percentile(values: Sequence[float], q: float) -> float:
 
 def measure(case: BenchCase, repeats_scale: float = 1.0) -> dict[str, object]:
     fn = case.setup()
-    fn()  # one untimed call: caches and lazy compilation
-    repeats = max(3, int(case.repeats * repeats_scale))
-    scale = {"us": 1e6, "ms": 1e3, "s": 1.0}[case.unit]
-    samples = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - t0) * scale)
+    if case.samples:
+        samples = [float(v) for v in fn()]  # type: ignore[attr-defined]
+        repeats = len(samples)
+        if not samples:
+            raise RuntimeError(f"bench case {case.name} produced no samples")
+    else:
+        fn()  # one untimed call: caches and lazy compilation
+        repeats = max(3 if case.repeats >= 3 else 1, int(case.repeats * repeats_scale))
+        scale = {"us": 1e6, "ms": 1e3, "s": 1.0}[case.unit]
+        samples = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            samples.append((time.perf_counter() - t0) * scale)
     median = statistics.median(samples)
     return {
         "name": case.name,

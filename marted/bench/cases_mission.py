@@ -1,0 +1,72 @@
+"""Bench cases of the whole daemon: a simulated mission's wall time, real-time task lateness."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from marted.bench import BenchCase
+
+
+def _mission_10min() -> Callable[[], object]:
+    from marted import clock
+    from marted.config import load
+    from marted.simrun import run_mission
+
+    config = load("configs/sim.toml").with_updates(sim={"seed": 2})
+    return lambda: clock.run(run_mission(config), virtual=True)
+
+
+def _mission_120s(record: bool) -> Callable[[], Callable[[], object]]:
+    def setup() -> Callable[[], object]:
+        import tempfile
+        from pathlib import Path
+
+        from marted import clock
+        from marted.config import load
+        from marted.simrun import run_mission
+
+        config = load("configs/sim.toml").with_updates(sim={"seed": 2}, mission={"duration_s": 120.0})
+        tmp = Path(tempfile.mkdtemp(prefix="marted-bench-mission-"))
+
+        def run() -> object:
+            return clock.run(run_mission(config, record_dir=tmp if record else None), virtual=True)
+
+        return run
+
+    return setup
+
+
+def _realtime_lateness() -> Callable[[], list[float]]:
+    """Attitude-task lateness (ms) over the first 40 s of a real-time mission.
+
+    Those 40 s hold the gyro zeroing, the initial fix, a 100-scan sweep with detection and
+    planning in the executor, and driving: the 16 ms loop must keep up while they run.
+    """
+    from marted import clock
+    from marted.config import load
+    from marted.simrun import run_mission
+
+    config = load("configs/sim.toml").with_updates(sim={"seed": 2}, mission={"duration_s": 40.0})
+
+    def run() -> list[float]:
+        out = clock.run(run_mission(config), virtual=False)
+        lateness = list(out.daemon.metrics.attitude_lateness_ms)
+        expected = out.summary["sim_s"] / (config.imu.data_interval_ms / 1000.0)
+        lost = expected - out.daemon.metrics.imu_samples
+        if lost > 2:  # the first and last sample may fall outside the run
+            raise RuntimeError(f"{lost:.0f} IMU samples lost in real time")
+        return lateness
+
+    return run
+
+
+CASES = [
+    BenchCase("mission.sim_120s_wall", "s", _mission_120s(False), repeats=3,
+              note="a 120 s simulated mission, no recording (CPU of the daemon and the simulator)"),
+    BenchCase("mission.sim_120s_wall_recorded", "s", _mission_120s(True), repeats=3,
+              note="the same with the MCAP flight recording: the ratio is the recording overhead"),
+    BenchCase("mission.sim_10min_wall", "s", _mission_10min, repeats=3, goal=30.0,
+              note="one 10-minute simulated mission in virtual time (issue 8 goal: <= 30 s)"),
+    BenchCase("mission.realtime_attitude_lateness", "ms", _realtime_lateness, samples=True, goal=2.0,
+              note="16 ms attitude task lateness, 40 s real-time run with sweep, detection, planning (p99 goal 2 ms)"),
+]
