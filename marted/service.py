@@ -13,6 +13,8 @@ import asyncio
 import contextlib
 import logging
 import signal
+from collections.abc import Callable
+from typing import Any
 
 import structlog
 
@@ -112,7 +114,9 @@ class MissionControl:
 
 
 async def serve(config: Config, *, start_mission: bool = True, notifier: Notifier | None = None,
-                stop: asyncio.Event | None = None) -> int:
+                stop: asyncio.Event | None = None,
+                on_ready: Callable[[Daemon, Any], None] | None = None) -> int:
+    """Run the daemon until SIGTERM/SIGINT (or ``stop``); ``on_ready(daemon, link)`` after READY."""
     loop = asyncio.get_running_loop()
     clock = LoopClock(loop)
     notifier = notifier or Notifier()
@@ -146,6 +150,8 @@ async def serve(config: Config, *, start_mission: bool = True, notifier: Notifie
         notifier.ready("devices up, kernels warm")
         log.info("ready", backends=config.backends.model_dump(), operator=link is not None)
         telemetry = asyncio.create_task(link.run_telemetry(), name="marted.telemetry") if link else None
+        if on_ready is not None:
+            on_ready(daemon, link)
         # With an operator link the command center says when the run starts; without one the
         # mission starts as soon as the daemon is ready.
         if start_mission and link is None:
