@@ -29,6 +29,7 @@ COMMANDS: tuple[str, ...] = (
     "marted.commands.attitude",
     "marted.commands.operator",
     "marted.commands.plot",
+    "marted.commands.replay",
     "marted.commands.bench",
 )
 

@@ -15,6 +15,7 @@ Channels (topic: schema, encoding). Foxglove's well-known schemas are protobuf
 ``/grid``          foxglove.Grid           protobuf
 ``/plan`` ...      foxglove.SceneUpdate    protobuf (one LINE_STRIP)
 ``/obstacles``     foxglove.SceneUpdate    protobuf (one cylinder per obstacle)
+``/sweep``         marted.Sweep            json (the body pose each scan of a sweep was placed with)
 ``/drive``         marted.DriveCommand     json
 ``/odometry``      marted.WheelOdometry    json
 ``/state``         marted.State            json (mission state changes)
@@ -23,6 +24,12 @@ Channels (topic: schema, encoding). Foxglove's well-known schemas are protobuf
 =================  ======================  =========================================
 
 Log times are the injected clock's time in nanoseconds (virtual time in the simulator).
+
+What ``marted replay`` needs to redo a decision exactly is recorded beside it: ``/sweep`` holds
+the exact scan times, gimbal angles and interpolated body poses a sweep was assembled with (the
+AHRS output is recorded only at the flush rate, too sparse to interpolate again), and a plan's
+metadata holds the start pose and goal yaw it was asked for (``start_x_m``, ``start_y_m``,
+``start_yaw_rad``, ``goal_yaw_rad``; ``repr`` of the floats, ``None`` when absent).
 
 Crash safety: messages collect in a small chunk that is written out and flushed to the OS at
 least every ``recording.flush_ms`` (on the next write, or by :meth:`Recorder.tick` /
@@ -49,8 +56,9 @@ import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, Protocol
+from typing import TYPE_CHECKING, Any, BinaryIO, Protocol
 
+from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
@@ -73,6 +81,9 @@ from marted.messages import (
     Waypoint,
     WheelOdometry,
 )
+
+if TYPE_CHECKING:
+    from marted.perception.sweep import BodyPose
 
 _log = logging.getLogger(__name__)
 
@@ -143,6 +154,11 @@ SCHEMAS: dict[str, ChannelSchema] = {
     "marted.WheelOdometry": _json_schema("marted.WheelOdometry", {
         "t_s": _NUM, "left_m": _NUM, "right_m": _NUM, "left_m_s": _NUM, "right_m_s": _NUM,
         "faults": {"type": "array", "items": _STR}}, "cumulative wheel travel and speeds per side"),
+    "marted.Sweep": _json_schema("marted.Sweep", {
+        "t_s": _NUM, **{k: {"type": "array", "items": _NUM} for k in (
+            "scan_t_s", "gimbal_roll_rad", "gimbal_pitch_rad", "x_m", "y_m", "z_m", "roll_rad", "pitch_rad",
+            "yaw_rad")}},
+        "per scan of one sweep: its time, gimbal angles and the body pose it was placed with"),
     "marted.State": _json_schema("marted.State", {"t_s": _NUM, "state": _STR, "detail": _STR},
                                  "mission state change"),
     "marted.Truth": _json_schema("marted.Truth", {
@@ -306,10 +322,27 @@ class Recorder:
         if self._wants("/grid"):
             self._write("/grid", "foxglove.Grid", fx.grid(g).SerializeToString())
 
-    def plan(self, t_s: float, waypoints: Sequence[Waypoint], channel: str = "/plan") -> None:
+    def plan(self, t_s: float, waypoints: Sequence[Waypoint], channel: str = "/plan", *,
+             start: Waypoint | None = None, goal_yaw_rad: float | None = None) -> None:
         if self._wants(channel):
-            self._write(channel, "foxglove.SceneUpdate",
-                        fx.plan_scene(t_s, waypoints, channel.strip("/") or "plan").SerializeToString())
+            scene = fx.plan_scene(t_s, waypoints, channel.strip("/") or "plan")
+            if start is not None:
+                # The request as well as the answer, so a replay can ask the planner again.
+                query = {"start_x_m": start.x_m, "start_y_m": start.y_m, "start_yaw_rad": start.yaw_rad,
+                         "goal_yaw_rad": goal_yaw_rad}
+                for entity in scene.entities:
+                    entity.metadata.extend(KeyValuePair(key=k, value=repr(v)) for k, v in query.items())
+            self._write(channel, "foxglove.SceneUpdate", scene.SerializeToString())
+
+    def sweep(self, t_s: float, scans: Sequence[LidarScan], bodies: Sequence[BodyPose]) -> None:
+        """The scans of one sweep with the body pose each was placed with (``bodies[i]`` for ``scans[i]``)."""
+        if self._wants("/sweep"):
+            self._write("/sweep", "marted.Sweep", _json({
+                "t_s": t_s, "scan_t_s": [s.t_s for s in scans],
+                "gimbal_roll_rad": [s.gimbal_roll_rad for s in scans],
+                "gimbal_pitch_rad": [s.gimbal_pitch_rad for s in scans],
+                **{k: [float(getattr(b, k)) for b in bodies]
+                   for k in ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")}}))
 
     def obstacles(self, t_s: float, obstacles: Sequence[Obstacle]) -> None:
         if self._wants("/obstacles"):
