@@ -48,7 +48,7 @@ class CloudFile:
     viewpoint_xyz_m: tuple[float, float, float] | None
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lzf_decompress(src: np.ndarray, out_len: int) -> np.ndarray:
     """LZF (liblzf) decompression; returns an empty array on corrupt input."""
     out = np.zeros(out_len, dtype=np.uint8)

@@ -54,7 +54,7 @@ UNREACHABLE = np.iinfo(np.int64).max // 4
 _ZERO_CLASS = 16
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def displacement_class(dx: int, dy: int) -> int:
     """0-7: on the ray of heading k; 8 + j: strictly between headings j and j + 1; 16: zero."""
     if dx == 0 and dy == 0:
@@ -119,7 +119,7 @@ def turn_bound_table() -> Int64Array:
 TURN_BOUND = turn_bound_table()
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _less(hf: Int64Array, hg: Int64Array, hs: Int64Array, i: int, j: int) -> bool:
     if hf[i] != hf[j]:
         return bool(hf[i] < hf[j])
@@ -128,14 +128,14 @@ def _less(hf: Int64Array, hg: Int64Array, hs: Int64Array, i: int, j: int) -> boo
     return bool(hs[i] < hs[j])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _swap(hf: Int64Array, hg: Int64Array, hs: Int64Array, i: int, j: int) -> None:
     hf[i], hf[j] = hf[j], hf[i]
     hg[i], hg[j] = hg[j], hg[i]
     hs[i], hs[j] = hs[j], hs[i]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _push(hf: Int64Array, hg: Int64Array, hs: Int64Array, n: int, f: int, g: int, s: int) -> int:
     hf[n] = f
     hg[n] = g
@@ -151,7 +151,7 @@ def _push(hf: Int64Array, hg: Int64Array, hs: Int64Array, n: int, f: int, g: int
     return n + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pop(hf: Int64Array, hg: Int64Array, hs: Int64Array, n: int) -> int:
     """Move the top entry to index n - 1 and restore the heap over [0, n - 1)."""
     n -= 1
@@ -173,7 +173,7 @@ def _pop(hf: Int64Array, hg: Int64Array, hs: Int64Array, n: int) -> int:
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _heuristic(r: int, c: int, h: int, gr: int, gc: int, ge: int, turn_cost: int,
                table: Int64Array, to_go: Int64Array, floor: int) -> int:
     d = to_go[r, c]
@@ -187,7 +187,7 @@ def _heuristic(r: int, c: int, h: int, gr: int, gc: int, ge: int, turn_cost: int
     return int(d + turn_cost * table[h, cls, ge])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _hpush(heap: Int64Array, n: int, key: int) -> int:
     heap[n] = key
     i = n
@@ -201,7 +201,7 @@ def _hpush(heap: Int64Array, n: int, key: int) -> int:
     return n + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _hpop(heap: Int64Array, n: int) -> tuple[int, int]:
     top = heap[0]
     n -= 1
@@ -222,7 +222,7 @@ def _hpop(heap: Int64Array, n: int) -> tuple[int, int]:
     return top, n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64Array,
                gr: int, gc: int, sr: int, sc: int, budget: int = -1) -> tuple[Int64Array, int, bool]:
     """Cheapest distance cost from cells to the goal cell, headings ignored (Dijkstra from the
@@ -280,14 +280,14 @@ def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64
     return dist, floor, True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grow(a: Int64Array) -> Int64Array:
     b = np.empty(2 * a.shape[0], dtype=np.int64)
     b[: a.shape[0]] = a
     return b
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Array,
            cost_diag: Int64Array, turn_cost: int, sr: int, sc: int, sh: int,
            gr: int, gc: int, gh: int, table: Int64Array, g: Int64Array, parent: Int64Array,

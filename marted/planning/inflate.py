@@ -54,7 +54,7 @@ def kernel_reach(spans: Int64Array) -> int:
     return int(max(np.abs(spans[:, 0]).max(), spans[:, 2].max()))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stamp_window(obstacle: npt.NDArray[np.uint8], spans: Int64Array, border_blocked: bool,
                   border_radius_cells: float, out_blocked: npt.NDArray[np.uint8],
                   r0: int, r1: int, c0: int, c1: int) -> None:

@@ -24,7 +24,7 @@ from marted.planning.astar import displacement_class
 UInt8Array = npt.NDArray[np.uint8]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def line_free(fwd_free: UInt8Array, r0: int, c0: int, r1: int, c1: int) -> bool:
     """Whether every cell the segment between the two cell centres touches is free."""
     rows, cols = fwd_free.shape

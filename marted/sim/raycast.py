@@ -90,7 +90,7 @@ def tile_bounds(h: FloatArray, tile_cells: int) -> tuple[FloatArray, FloatArray]
     return np.ascontiguousarray(tmax), np.ascontiguousarray(tmin)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ray_box(px: float, py: float, pz: float, dx: float, dy: float, dz: float,
              boxes: FloatArray, k: int) -> float:
     """Slab test; 0 when the origin is inside the box."""
@@ -118,7 +118,7 @@ def _ray_box(px: float, py: float, pz: float, dx: float, dy: float, dz: float,
     return max(tn, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cell_hit(px: float, py: float, pz: float, dx: float, dy: float, dz: float, h: FloatArray,
               i: int, j: int, cell: float, ta: float, tb: float) -> float:
     """First t in [ta, tb] where the ray meets the bilinear patch of cell (i, j), else inf."""
@@ -171,7 +171,7 @@ def _cell_hit(px: float, py: float, pz: float, dx: float, dy: float, dz: float, 
     return t
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _march_cells(px: float, py: float, pz: float, dx: float, dy: float, dz: float, h: FloatArray,
                  cell: float, ta: float, tb: float) -> float:
     """Amanatides-Woo walk over the cells the ray crosses in [ta, tb]."""
@@ -213,7 +213,7 @@ def _march_cells(px: float, py: float, pz: float, dx: float, dy: float, dz: floa
     return _INF
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cast_floor(px: float, py: float, pz: float, dx: float, dy: float, dz: float, t_hi: float,
                 h: FloatArray, cell: float, L: float, W: float, T: int,
                 tmax: FloatArray, tmin: FloatArray, zlo: float, zhi: float) -> float:
@@ -302,7 +302,7 @@ def _cast_floor(px: float, py: float, pz: float, dx: float, dy: float, dz: float
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cast_rays(origins: FloatArray, dirs: FloatArray, max_t: float, boxes: FloatArray, h: FloatArray,
               cell: float, L: float, W: float, T: int, tmax: FloatArray, tmin: FloatArray) -> FloatArray:
     n = dirs.shape[0]
