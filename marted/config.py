@@ -317,6 +317,18 @@ class PerceptionConfig(Section):
     # sight, within this range of the sensor (see marted.perception.detect).
     shadow_min_gap_m: Pos = 0.2
     shadow_max_range_m: Pos = 3.2
+    # Rim shadows (ordered sweeps): a gap of min..max along one line of sight whose last return
+    # before it stands rim_min_height_m above the ground and rim_min_prominence_m above the
+    # returns 7-16 cm before it (a narrow rim ridge, not a broad crest), on at least
+    # rim_min_lines lines of sight. A crater found only so is reported hidden_crater_depth_m deep.
+    rim_shadow_min_gap_m: Pos = 0.2
+    rim_shadow_max_gap_m: Pos = 0.7
+    rim_min_height_m: Pos = 0.006
+    rim_min_prominence_m: Pos = 0.005
+    # ... or whose far end is 1 cm or more below the ground and this far below its near end.
+    rim_step_min_m: Pos = 0.025
+    rim_min_lines: Annotated[int, Field(ge=1)] = 6
+    hidden_crater_depth_m: Annotated[float, Field(gt=0, le=0.5)] = 0.15
 
 
 class PlanningConfig(Section):
@@ -332,8 +344,11 @@ class PlanningConfig(Section):
     # Tier 3 crosses concave cells shallower than rover.wheel_clearance_m at this cost per metre.
     tier3_concave_cost: Annotated[float, Field(ge=1)] = 5.0
     # Crater depths are lower bounds (the floor is rarely in view): tier 3 crosses a concave
-    # cell only when depth x this factor is below rover.wheel_clearance_m.
-    tier3_depth_safety_factor: Annotated[float, Field(ge=1)] = 2.0
+    # cell only when depth x this factor is below rover.wheel_clearance_m. Measured in sim
+    # missions the seen depth is 1.5-4.3x short of the true one and does not tell deep from
+    # shallow craters (133 mm seen as 31 mm, 53 mm as 33 mm), so the default 4.0 puts every
+    # crater the detector reports (>= perception.crater_min_depth_m = 25 mm) out of reach.
+    tier3_depth_safety_factor: Annotated[float, Field(ge=1)] = 4.0
     # Unknown cells: "traversable" at unknown_cost_factor per metre (the arena is mostly free and
     # every sweep replans), or "blocked" (treated as convex obstacles and inflated).
     unknown_policy: Literal["traversable", "blocked"] = "traversable"

@@ -22,7 +22,7 @@ from marted.config import Config
 from marted.messages import Cell, OccupancyGrid
 from marted.perception.detect import detect_sweep
 from marted.perception.result import Detection, Region, arena_region
-from marted.perception.sweep import Sweep, ground_range_pitches
+from marted.perception.sweep import Sweep, configured_pitches
 
 if TYPE_CHECKING:
     from marted.sim.world import World
@@ -37,9 +37,6 @@ def detected_tolerance_m(truth: Truth) -> float:
     """Thesis table: "detected" when a detection of the right kind is centred on the obstacle
     (within its radius, and never looser than 100 mm is tight)."""
     return max(MATCH_M, truth.size_m / 2.0)
-SWEEP_NEAR_M = 0.45
-SWEEP_FAR_M = 4.0
-SWEEP_SCANS = 100
 
 
 def scene_config(base: Config | None = None, rocks: int = 0, craters: int = 0) -> Config:
@@ -47,8 +44,9 @@ def scene_config(base: Config | None = None, rocks: int = 0, craters: int = 0) -
     return cfg.with_updates(sim={"terrain": {"rocks": rocks, "craters": craters}})
 
 
-def sweep_pitches(config: Config, scans: int = SWEEP_SCANS) -> np.ndarray:
-    return ground_range_pitches(config.rover.lidar_height_m, SWEEP_NEAR_M, SWEEP_FAR_M, scans)
+def sweep_pitches(config: Config) -> np.ndarray:
+    """The daemon's sweep for ``config`` (``config.sass``: spacing, near/far, scans, order)."""
+    return configured_pitches(config.sass, config.rover.lidar_height_m)
 
 
 @dataclass(frozen=True)
@@ -68,17 +66,15 @@ class Scene:
     region: Region
 
 
-def _sweep(config: Config, world: World, x_m: float, y_m: float, yaw_rad: float, seed: int,
-           scans: int) -> Sweep:
+def _sweep(config: Config, world: World, x_m: float, y_m: float, yaw_rad: float, seed: int) -> Sweep:
     from marted.sim.lidar_model import simulate_sweep
 
     rng = np.random.default_rng(10_000 + seed)
-    pitches = [float(p) for p in sweep_pitches(config, scans)]
+    pitches = [float(p) for p in sweep_pitches(config)]
     return Sweep.from_transforms(simulate_sweep(world, x_m, y_m, yaw_rad, pitches, rng, config))
 
 
-def thesis_scene(kind: str, size_m: float, distance_m: float, seed: int, config: Config | None = None,
-                 scans: int = SWEEP_SCANS) -> Scene:
+def thesis_scene(kind: str, size_m: float, distance_m: float, seed: int, config: Config | None = None) -> Scene:
     """One thesis-test trial: ``kind`` "rock" (``size_m`` = height) or "crater" (``size_m`` =
     depth, 475 mm across) at ``distance_m`` from the LIDAR, bearing and terrain from ``seed``."""
     from marted.sim.world import Crater, Rock, World
@@ -98,10 +94,10 @@ def thesis_scene(kind: str, size_m: float, distance_m: float, seed: int, config:
         world = world.with_obstacles(craters=[Crater(ox, oy, THESIS_CRATER[0], size_m)])
         truth = Truth("crater", ox, oy, THESIS_CRATER[0], size_m)
     region = arena_region(cfg.arena.length_m, cfg.arena.width_m, cfg.perception.wall_margin_m)
-    return Scene(cfg, _sweep(cfg, world, bx, by, yaw, seed, scans), (truth,), region)
+    return Scene(cfg, _sweep(cfg, world, bx, by, yaw, seed), (truth,), region)
 
 
-def empty_scene(seed: int, config: Config | None = None, scans: int = SWEEP_SCANS) -> Scene:
+def empty_scene(seed: int, config: Config | None = None) -> Scene:
     """Obstacle-free undulating terrain, the rover somewhere in the first half of the arena."""
     from marted.sim.world import World
 
@@ -110,10 +106,10 @@ def empty_scene(seed: int, config: Config | None = None, scans: int = SWEEP_SCAN
     x, y, yaw = float(rng.uniform(0.6, 3.0)), float(rng.uniform(0.8, 3.0)), float(rng.uniform(-0.7, 0.7))
     world = World.generate(cfg, seed)
     region = arena_region(cfg.arena.length_m, cfg.arena.width_m, cfg.perception.wall_margin_m)
-    return Scene(cfg, _sweep(cfg, world, x, y, yaw, seed, scans), (), region)
+    return Scene(cfg, _sweep(cfg, world, x, y, yaw, seed), (), region)
 
 
-def layout_scene(seed: int, config: Config | None = None, scans: int = SWEEP_SCANS) -> Scene:
+def layout_scene(seed: int, config: Config | None = None) -> Scene:
     """A random full-arena layout (3 rocks, 2 craters in the obstacle zone, sizes per the rules),
     the rover at the end of the start zone looking down the arena."""
     from marted.sim.world import World
@@ -125,7 +121,7 @@ def layout_scene(seed: int, config: Config | None = None, scans: int = SWEEP_SCA
     truth = tuple([Truth("rock", r.x_m, r.y_m, r.diameter_m, r.height_m) for r in world.rocks]
                   + [Truth("crater", c.x_m, c.y_m, c.diameter_m, c.depth_m) for c in world.craters])
     region = arena_region(cfg.arena.length_m, cfg.arena.width_m, cfg.perception.wall_margin_m)
-    return Scene(cfg, _sweep(cfg, world, x, y, yaw, seed, scans), truth, region)
+    return Scene(cfg, _sweep(cfg, world, x, y, yaw, seed), truth, region)
 
 
 def in_view(scene: Scene, truth: Truth, max_range_m: float = 3.0) -> bool:
@@ -141,7 +137,7 @@ def in_view(scene: Scene, truth: Truth, max_range_m: float = 3.0) -> bool:
     a = math.atan2(math.sin(math.atan2(dy, dx) - heading), math.cos(math.atan2(dy, dx) - heading))
     if r > max_range_m or abs(a) >= math.radians(75):
         return False
-    steepest = math.asin(math.sin(math.atan2(s[2], SWEEP_NEAR_M)) * math.cos(a))
+    steepest = math.asin(math.sin(float(np.max(sweep_pitches(scene.config)))) * math.cos(a))
     if r < s[2] / math.tan(steepest):
         return False
     # Hidden behind a rock nearer the sensor on (about) the same line of sight.
@@ -211,7 +207,7 @@ def _setup_sweep(method: str) -> Callable[[], Callable[[], object]]:
         from marted.arena import ArenaMap
         from marted.perception.grid import arena_grid, mark_detection
 
-        scene = layout_scene(3, scans=110)
+        scene = layout_scene(3)  # the daemon's sweep (config.sass): about 91 000 points
         n = int(np.isfinite(scene.sweep.ranges_m).sum())
         if n < 90_000:
             raise RuntimeError(f"bench sweep has only {n} points; it must have at least 90 000")
@@ -230,7 +226,7 @@ def _setup_sweep(method: str) -> Callable[[], Callable[[], object]]:
 
 CASES: list[BenchCase] = [
     BenchCase("perception.detect_sweep", "ms", _setup_sweep("default"), repeats=50, goal=15.0,
-              note="default pipeline, 110-scan sweep (>= 90 000 points): assembly, detection, grid"),
+              note="default pipeline, the configured 100-scan sweep (>= 90 000 points): assembly, detection, grid"),
     BenchCase("perception.detect_sweep_thesis", "ms", _setup_sweep("thesis"), repeats=20,
               note="thesis pipeline (voxel, RANSAC tiles, Euclidean clusters) on the same sweep"),
 ]

@@ -16,7 +16,7 @@ from marted.messages import FloatArray
 from marted.perception.result import PerceptionError
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _find(parent: np.ndarray, i: int) -> int:
     root = i
     while parent[root] != root:
@@ -28,7 +28,7 @@ def _find(parent: np.ndarray, i: int) -> int:
     return root
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cluster(points: np.ndarray, distance: float) -> np.ndarray:
     n = points.shape[0]
     labels = np.full(n, -1, dtype=np.int64)

@@ -24,7 +24,11 @@ rim of a crater cut by a tile edge marked as a rock.
    This works from a bare cloud (a point and the sensor position define the beam); with an
    ordered sweep the beams that returned nothing where they should have met the ground add
    shadow cells next to a crater found this way. The empty cells from there back to the near
-   rim along the line of sight are the crater's hidden near half. Long gaps in the ground
+   rim along the line of sight are the crater's hidden near half. On ground falling away a
+   crater can hide entirely behind its rim: then the ordered sweep shows it as *rim shadows*
+   (:func:`_rim_shadows`): on one beam index across the scans, a 0.2-0.7 m jump between two
+   returns whose near end is a narrow raised ridge, or whose far end comes back below the
+   ground; several lines of sight agreeing make a crater. Long gaps in the ground
    returns with no such evidence are reported as hidden ground (grid UNKNOWN), not craters:
    from a 0.35 m sensor a crest of the undulations hides the ground behind it the same way.
 5. **Clusters**: 8-connected components of rock cells and of crater cells (grid-based
@@ -54,7 +58,7 @@ from marted.perception.sweep import Sweep
 _EIGHT = np.ones((3, 3), dtype=bool)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cell_stats(points: np.ndarray, ox: float, oy: float, cell: float, nx: int,
                 ny: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     count = np.zeros((nx, ny), dtype=np.int64)
@@ -76,7 +80,7 @@ def _cell_stats(points: np.ndarray, ox: float, oy: float, cell: float, nx: int,
     return count, sumz, minz, maxz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _block_values(count: np.ndarray, sumz: np.ndarray, minz: np.ndarray, maxz: np.ndarray, bc: int,
                   flat_tol: float) -> tuple[np.ndarray, np.ndarray]:
     nx, ny = count.shape
@@ -98,7 +102,7 @@ def _block_values(count: np.ndarray, sumz: np.ndarray, minz: np.ndarray, maxz: n
     return z, valid
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ground_at(G: np.ndarray, ox: float, oy: float, block: float, x: float, y: float) -> float:
     """Bilinear ground height between block centres (clamped at the edges)."""
     nbx, nby = G.shape
@@ -116,7 +120,7 @@ def _ground_at(G: np.ndarray, ox: float, oy: float, block: float, x: float, y: f
                  + (1 - fu) * fv * G[a, b1] + fu * fv * G[a1, b1])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _residuals(points: np.ndarray, G: np.ndarray, ox: float, oy: float, cell: float, block: float,
                nx: int, ny: int, rock_thr: float, crater_thr: float, void_margin: float,
                sx: float, sy: float, sz: float, max_void_m: float
@@ -164,7 +168,7 @@ def _residuals(points: np.ndarray, G: np.ndarray, ox: float, oy: float, cell: fl
     return resid, above, below, min_r, void
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _no_return(origins: np.ndarray, dirs: np.ndarray, G: np.ndarray, ox: float, oy: float, cell: float,
                block: float, nx: int, ny: int, max_range: float) -> np.ndarray:
     """Cells where beams that returned nothing should have met the ground."""
@@ -188,7 +192,7 @@ def _no_return(origins: np.ndarray, dirs: np.ndarray, G: np.ndarray, ox: float, 
     return hits
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _shadow_walk(seed: np.ndarray, count: np.ndarray, ox: float, oy: float, cell: float, sx: float,
                  sy: float, max_walk: float) -> np.ndarray:
     """From every crater cell, walk toward the sensor across cells without points.
@@ -223,7 +227,7 @@ def _shadow_walk(seed: np.ndarray, count: np.ndarray, ox: float, oy: float, cell
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gap_shadow(count: np.ndarray, rockish: np.ndarray, ox: float, oy: float, cell: float, sx: float,
                 sy: float, min_range: float, max_range: float, min_gap: float, max_gap: float) -> np.ndarray:
     """Empty cells inside a long gap of ground returns along the line of sight.
@@ -278,6 +282,92 @@ def _gap_shadow(count: np.ndarray, rockish: np.ndarray, ox: float, oy: float, ce
     return out
 
 
+@njit(cache=True, nogil=True)
+def _rim_shadows(R: np.ndarray, p: np.ndarray, angles: np.ndarray, ranges: np.ndarray, G: np.ndarray,
+                 ox: float, oy: float, cell: float, block: float, rockish: np.ndarray, min_gap: float,
+                 max_gap: float, min_rim: float, max_rim: float, min_prominence: float, min_step: float,
+                 near_m: float, far_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Shadows cast by a crater's rim, from the ordered sweep (one beam index = one line of sight).
+
+    Along one beam index the scans, nearest ground first, step a few cm apart over the ground.
+    A jump of ``min_gap .. max_gap`` between two consecutive returns is hidden ground. It is a
+    crater's shadow, not a crest's, when the last return before it stands ``min_rim`` or more
+    above the fitted ground (below rock height) *and* at least ``min_prominence`` above the
+    returns 7-16 cm before it on the same line of sight: a narrow rim ridge. A crest of the
+    undulations (1.2 m wavelength) rises over tens of cm, so the ground fit follows it and the
+    returns before its top sit as high as the top. A jump also counts when its far end lies
+    1 cm or more below the ground and ``min_step`` below its near end: the far wall of a
+    shallow bowl whose returns stop short of ``crater_min_depth_m``. Returns (cells crossed by the hidden stretch,
+    jumps per cell at the jump's middle).
+    """
+    S, N = ranges.shape
+    nx, ny = rockish.shape
+    cells = np.zeros((nx, ny), dtype=np.int64)
+    starts = np.zeros((nx, ny), dtype=np.int64)
+    order = np.argsort(R[:, 2, 0])  # front beam's z component: steepest (nearest ground) first
+    c = np.cos(angles)
+    s = np.sin(angles)
+    hist_d = np.empty(16)
+    hist_r = np.empty(16)
+    step = cell * 0.5
+    for i in range(N):
+        m = 0
+        have = False
+        pd = 0.0
+        pr = 0.0
+        px = 0.0
+        py = 0.0
+        for kk in range(S):
+            k = order[kk]
+            r = ranges[k, i]
+            if not np.isfinite(r):
+                continue
+            x = p[k, 0] + r * (R[k, 0, 0] * c[i] + R[k, 0, 1] * s[i])
+            y = p[k, 1] + r * (R[k, 1, 0] * c[i] + R[k, 1, 1] * s[i])
+            z = p[k, 2] + r * (R[k, 2, 0] * c[i] + R[k, 2, 1] * s[i])
+            d = np.sqrt((x - p[k, 0]) ** 2 + (y - p[k, 1]) ** 2)
+            res = z - _ground_at(G, ox, oy, block, x, y)
+            if have:
+                gap = d - pd
+                if min_gap <= gap <= max_gap and near_m <= pd <= far_m and pr < max_rim:
+                    pi = int((px - ox) / cell)
+                    pj = int((py - oy) / cell)
+                    inside = 0 <= pi < nx and 0 <= pj < ny
+                    if inside and not rockish[pi, pj]:
+                        acc = 0.0
+                        na = 0
+                        for b in range(min(m, 16)):
+                            back = pd - hist_d[b]
+                            if 0.07 <= back <= 0.16:
+                                acc += hist_r[b]
+                                na += 1
+                        rim = pr >= min_rim and na > 0 and pr - acc / na >= min_prominence
+                        # Or a step: the far end comes back below the ground (the far wall)
+                        # with the near end above it; a crest's shadow ends at ground level.
+                        step_down = res <= -0.01 and pr - res >= min_step
+                        if rim or step_down:
+                            dx = (x - px) / gap
+                            dy = (y - py) / gap
+                            t = step
+                            while t < gap:
+                                qi = int((px + dx * t - ox) / cell)
+                                qj = int((py + dy * t - oy) / cell)
+                                if 0 <= qi < nx and 0 <= qj < ny:
+                                    cells[qi, qj] += 1
+                                t += step
+                            mi = int((0.5 * (px + x) - ox) / cell)
+                            mj = int((0.5 * (py + y) - oy) / cell)
+                            if 0 <= mi < nx and 0 <= mj < ny:
+                                starts[mi, mj] += 1
+                # Keep the previous return in the history (ring of the last 16).
+                hist_d[m % 16] = pd
+                hist_r[m % 16] = pr
+                m += 1
+            have = True
+            pd, pr, px, py = d, res, x, y
+    return cells, starts
+
+
 def _rock(points: FloatArray, heights: FloatArray, sensor: tuple[float, float, float]) -> Obstacle:
     s = np.array(sensor[:2])
     rel = points[:, :2] - s
@@ -304,11 +394,12 @@ def _crater(cells_xy: FloatArray, depth_m: float, points: int, cell: float) -> O
 
 def detect_default(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m: tuple[float, float, float],
                    region: Region | None = None, missing_rays: tuple[FloatArray, FloatArray] | None = None,
-                   ground_z_m: float = 0.0) -> Detection:
+                   ground_z_m: float = 0.0, sweep: Sweep | None = None) -> Detection:
     """Rocks and craters in a cloud (arena frame or the CLI's cloud frame, z up).
 
     ``missing_rays`` (origins, unit directions) are the beams of an ordered sweep that returned
-    nothing. Raises :class:`NoGroundError` when there is no ground to compare with.
+    nothing; ``sweep`` is the ordered sweep the cloud came from (rim shadows, step 4). Raises
+    :class:`NoGroundError` when there is no ground to compare with.
     """
     pts_in = np.asarray(points_m)
     if pts_in.size == 0:
@@ -386,6 +477,22 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m:
         # start one: dust and absorbing patches lose single beams anywhere.
         shadow = (noret > 0) & (count == 0)
         crater_mask = ndimage.binary_propagation(crater_mask, structure=_EIGHT, mask=crater_mask | shadow)
+    rim_starts = np.zeros_like(count)
+    if sweep is not None:
+        rim_cells, rim_starts = _rim_shadows(
+            sweep.rotations, sweep.positions_m, sweep.angles_rad, sweep.ranges_m, G, ox, oy, cell, block,
+            rockish, config.rim_shadow_min_gap_m, config.rim_shadow_max_gap_m, config.rim_min_height_m,
+            config.rock_min_height_m, config.rim_min_prominence_m, config.rim_step_min_m, 0.3,
+            config.shadow_max_range_m)
+        # Rim shadows join only where several lines of sight agree: one raised return before a
+        # gap happens on any terrain, a rim ridge casts one on every line crossing it.
+        rim_mask = (rim_cells > 0) & (count == 0)
+        rim_lab, n_rim = ndimage.label(rim_mask, structure=_EIGHT)
+        if n_rim:
+            lines = ndimage.sum_labels(rim_starts, rim_lab, index=np.arange(1, n_rim + 1))
+            keep = np.concatenate([[False], lines >= config.rim_min_lines])
+            rim_starts = np.where(keep[rim_lab], rim_starts, 0)
+            crater_mask |= keep[rim_lab]
     crater_lab, n_crater = ndimage.label(crater_mask, structure=_EIGHT)
     accepted = np.zeros(n_crater + 1, dtype=bool)
     if n_crater:
@@ -393,13 +500,21 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m:
         nbelow = ndimage.sum_labels(below, crater_lab, index=idx)
         ncells = ndimage.sum_labels(np.ones_like(below), crater_lab, index=idx)
         depth = ndimage.minimum(np.where(np.isfinite(min_r), min_r, 0.0), crater_lab, index=idx)
+        rim_lines = ndimage.sum_labels(rim_starts, crater_lab, index=idx)
         for label in range(1, n_crater + 1):
-            if nbelow[label - 1] < config.min_cluster_points or ncells[label - 1] < 2:
+            seen = nbelow[label - 1] >= config.min_cluster_points
+            hidden = rim_lines[label - 1] >= config.rim_min_lines
+            if not (seen or hidden) or ncells[label - 1] < 2:
                 continue
             accepted[label] = True
             ci, cj = np.nonzero(crater_lab == label)
             cells_xy = np.stack([ox + (ci + 0.5) * cell, oy + (cj + 0.5) * cell], axis=1)
-            obstacles.append(_crater(cells_xy, float(-depth[label - 1]), int(nbelow[label - 1]), cell))
+            depth_m = float(-depth[label - 1])
+            if not seen:
+                # Hidden behind its rim, the bowl gives no depth: assume the configured one
+                # (default the deepest crater of the rules) so no planner tier drives through it.
+                depth_m = max(depth_m, config.hidden_crater_depth_m)
+            obstacles.append(_crater(cells_xy, depth_m, int(nbelow[label - 1]), cell))
             footprints.append(cells_xy)
     ui, uj = np.nonzero(gap & ~accepted[crater_lab])
     unknown = np.stack([ox + (ui + 0.5) * cell, oy + (uj + 0.5) * cell], axis=1)
@@ -418,11 +533,12 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m:
 
 def detect(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m: tuple[float, float, float],
            method: str | None = None, region: Region | None = None,
-           missing_rays: tuple[FloatArray, FloatArray] | None = None) -> Detection:
-    """Run the pipeline named by ``method`` (``config.method`` when None) on a cloud."""
+           missing_rays: tuple[FloatArray, FloatArray] | None = None, sweep: Sweep | None = None) -> Detection:
+    """Run the pipeline named by ``method`` (``config.method`` when None) on a cloud (``sweep``:
+    the ordered sweep it came from, when there is one)."""
     name = method or config.method
     if name == "default":
-        return detect_default(points_m, config, sensor_xyz_m, region, missing_rays)
+        return detect_default(points_m, config, sensor_xyz_m, region, missing_rays, sweep=sweep)
     if name == "thesis":
         from marted.perception.thesis import detect_thesis
 
@@ -435,4 +551,5 @@ def detect_sweep(sweep: Sweep, config: PerceptionConfig, region: Region | None =
     """Assemble an ordered sweep and detect; the default method also uses its lost beams."""
     name = method or config.method
     missing = sweep.missing_rays() if name == "default" else None
-    return detect(sweep.cloud(), config, sweep.sensor_xyz_m(), name, region, missing)
+    return detect(sweep.cloud(), config, sweep.sensor_xyz_m(), name, region, missing,
+                  sweep if name == "default" else None)

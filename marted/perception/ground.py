@@ -50,7 +50,7 @@ class TilePlanes:
         return (i, j) if np.isfinite(d2[i, j]) else None
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fit_plane_lsq(pts: np.ndarray) -> np.ndarray:
     """Least-squares plane through points (smallest eigenvector of the scatter)."""
     c = np.zeros(3)
@@ -71,7 +71,7 @@ def _fit_plane_lsq(pts: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ransac_tiles(points: np.ndarray, x0: float, y0: float, stride: float, nx: int, ny: int,
                   iterations: int, threshold: float, min_normal_z: float, min_points: int,
                   seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -193,7 +193,7 @@ def ransac_tiles(points_m: FloatArray, tile_m: float, threshold_m: float, iterat
 # ---------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _window_median(values: np.ndarray, valid: np.ndarray, need: np.ndarray, radius: int,
                    min_count: int) -> np.ndarray:
     """Median of the valid blocks in a (2r+1)^2 window. Wide windows are sampled every other
@@ -226,7 +226,7 @@ def _window_median(values: np.ndarray, valid: np.ndarray, need: np.ndarray, radi
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _solve_first(N: np.ndarray, rhs: np.ndarray, n: int) -> float:
     """First unknown of the n x n system N x = rhs (Gaussian elimination with partial pivoting,
     in place; no allocation, which for thousands of 6 x 6 systems is most of the cost)."""
@@ -255,7 +255,7 @@ def _solve_first(N: np.ndarray, rhs: np.ndarray, n: int) -> float:
     return float(x[0])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _local_quadric(values: np.ndarray, inlier: np.ndarray, g0: np.ndarray, need: np.ndarray, radius: int,
                    sigma: float) -> np.ndarray:
     """Weighted least-squares quadric z = c0 + c1 u + c2 v + c3 u^2 + c4 uv + c5 v^2 at each
@@ -359,7 +359,7 @@ def _local_quadric(values: np.ndarray, inlier: np.ndarray, g0: np.ndarray, need:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fill_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Fill invalid blocks with the mean of valid 8-neighbours, growing outward until full."""
     nx, ny = values.shape

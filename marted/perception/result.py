@@ -96,7 +96,7 @@ def arena_region(length_m: float, width_m: float, wall_margin_m: float) -> Regio
     return Region(wall_margin_m, length_m - wall_margin_m, wall_margin_m, width_m - wall_margin_m)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crop(points: np.ndarray, sx: float, sy: float, r2: float, x0: float, x1: float, y0: float,
           y1: float) -> tuple[np.ndarray, int]:
     n = points.shape[0]

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from marted.config import RoverConfig
+from marted.config import RoverConfig, SassConfig
 from marted.messages import Attitude, FloatArray, LidarScan, Pose2D, RangeCode
 from marted.perception.result import PerceptionError
 
@@ -83,6 +83,16 @@ def ground_range_pitches(height_m: float, near_m: float, far_m: float, scans: in
     return np.arctan2(height_m, r)
 
 
+def configured_pitches(sass: SassConfig, lidar_height_m: float) -> FloatArray:
+    """The gimbal pitch offsets (rad, positive nose down) of one sweep as the daemon takes it,
+    far ground first: ``sass.sweep_spacing`` "ground_range" (:func:`ground_range_pitches` over
+    ``sweep_near_m .. sweep_far_m``) or "angle" (even steps between the two pitch limits)."""
+    if sass.sweep_spacing == "ground_range":
+        return ground_range_pitches(lidar_height_m, sass.sweep_near_m, sass.sweep_far_m, sass.sweep_scans)[::-1]
+    top, bottom = math.radians(sass.sweep_max_pitch_deg), math.radians(sass.sweep_min_pitch_deg)
+    return -(top + (bottom - top) * np.arange(sass.sweep_scans) / (sass.sweep_scans - 1))
+
+
 @dataclass(frozen=True, slots=True)
 class Sweep:
     """The scans of one sweep in order: ``ranges_m[s, i]`` is NaN where beam ``i`` of scan ``s``
@@ -137,7 +147,7 @@ class Sweep:
         )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sweep_points(R: np.ndarray, p: np.ndarray, angles: np.ndarray, ranges: np.ndarray) -> np.ndarray:
     S, N = ranges.shape
     c = np.cos(angles)
@@ -161,7 +171,7 @@ def _sweep_points(R: np.ndarray, p: np.ndarray, angles: np.ndarray, ranges: np.n
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _missing_rays(R: np.ndarray, p: np.ndarray, angles: np.ndarray,
                   ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     S, N = ranges.shape

@@ -61,12 +61,7 @@ def test_thesis_test_detection_rates(thesis_scenes: dict[tuple[str, float, float
     print(format_table(f"thesis pipeline, {SEEDS} terrain seeds per cell, centre on the obstacle", thesis))
     for label, row in default.items():
         for d, rate in row.items():
-            if label.startswith("crater") and d == 2.5:
-                # From 0.35 m a crater on ground falling away hides entirely behind its rim
-                # (see the campaign notes); about 4 in 5 are seen at 2.5 m.
-                assert rate >= 0.6, (label, d, rate)
-            else:
-                assert rate >= 0.95, (label, d, rate)
+            assert rate >= 0.95, (label, d, rate)
     assert sum(sum(r.values()) for r in default.values()) > sum(sum(r.values()) for r in thesis.values()) + 2
 
 
@@ -109,7 +104,7 @@ def test_random_layouts_mark_every_obstacle_in_view() -> None:
                 craters_ok += ok
     print(f"\nlayouts: rocks {rocks_ok}/{rocks}, craters {craters_ok}/{craters} within 3 m, centre within 100 mm")
     assert rocks >= 10 and rocks_ok == rocks
-    assert craters >= 5 and craters_ok >= 0.8 * craters
+    assert craters >= 5 and craters_ok >= 0.9 * craters
 
 
 def test_grid_marks_classes_walls_and_depth() -> None:
@@ -185,3 +180,19 @@ def test_detection_repeats_exactly(rock_scene: Scene) -> None:
         a = detect_sweep(s.sweep, s.config.perception, s.region, method)
         b = detect_sweep(s.sweep, s.config.perception, s.region, method)
         assert a.obstacles == b.obstacles
+
+
+def test_crater_hidden_behind_its_rim_is_found_by_its_rim_shadow() -> None:
+    # Seeds 2 and 17 at 2.5 m: the crater lies on ground falling away from the sensor, and no
+    # return inside it is below the undisturbed ground; only the rim shadows show it.
+    for seed in (2, 17):
+        s = thesis_scene("crater", THESIS_CRATER[1], 2.5, seed)
+        t = s.truth[0]
+        pc = s.config.perception
+        det = detect_sweep(s.sweep, pc, s.region, "default")
+        assert matches(det, t, detected_tolerance_m(t)), (seed, det.obstacles)
+        crater = min(det.craters, key=lambda o: math.hypot(o.x_m - t.x_m, o.y_m - t.y_m))
+        assert crater.height_m >= pc.hidden_crater_depth_m
+        # Without the rim-shadow evidence (more lines than a sweep has) it is lost.
+        blind = s.config.with_updates(perception={"rim_min_lines": 100_000}).perception
+        assert not matches(detect_sweep(s.sweep, blind, s.region, "default"), t, detected_tolerance_m(t))
