@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
             updates["mission"] = {"duration_s": args.duration_s}
         config = base.with_updates(**updates)
         # The CAN driver's reader thread needs a moment of real time to hand frames over.
-        grace_s = 0.002 if args.through_emulators else 0.0
+        grace_s = 0.0005 if args.through_emulators else 0.0
         run_dir = out if args.runs == 1 else out / f"seed{seed:04d}"
         # Campaigns skip the recording unless asked: 200 missions of MCAP is a lot of disk.
         record = not args.no_record and args.runs == 1
