@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 
 from marted.config import RoverConfig, SassConfig
+from marted.geometry import sensor_transform
 from marted.messages import Attitude, FloatArray, LidarScan, Pose2D, RangeCode
 from marted.perception.result import PerceptionError
 
@@ -42,29 +43,11 @@ class BodyPose:
     yaw_rad: float
 
 
-def rot_x(a: float) -> FloatArray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> FloatArray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(a: float) -> FloatArray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def sensor_pose(body: BodyPose, gimbal_roll_rad: float, gimbal_pitch_rad: float,
                 rover: RoverConfig) -> tuple[FloatArray, FloatArray]:
     """(R sensor -> arena, sensor position in the arena) for one body pose and gimbal state."""
-    R_body = rot_z(body.yaw_rad) @ rot_y(body.pitch_rad) @ rot_x(body.roll_rad)
-    mount = np.array([rover.lidar_forward_m, 0.0, rover.lidar_height_m])
-    p = np.array([body.x_m, body.y_m, body.z_m]) + R_body @ mount
-    R = R_body @ rot_x(gimbal_roll_rad) @ rot_y(gimbal_pitch_rad)
-    return R, p
+    return sensor_transform(body.x_m, body.y_m, body.z_m, body.roll_rad, body.pitch_rad, body.yaw_rad,
+                            gimbal_roll_rad, gimbal_pitch_rad, rover.lidar_forward_m, rover.lidar_height_m)
 
 
 def ground_range_pitches(height_m: float, near_m: float, far_m: float, scans: int) -> FloatArray:

@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from marted.config import Config, RoverConfig, SimLidarConfig
+from marted.geometry import rot_x, rot_y, rot_z, sensor_transform  # noqa: F401 (re-exported)
 from marted.messages import RangeCode
 from marted.sim.world import World
 
@@ -41,21 +42,6 @@ STEPS_PER_REV = 1440
 ANGLE_INCREMENT_RAD = 2.0 * math.pi / STEPS_PER_REV
 # Cast a little past the maximum range so noise can push a far return over the limit.
 _CAST_MARGIN_M = 1.0
-
-
-def rot_x(a: float) -> FloatArray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> FloatArray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(a: float) -> FloatArray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def step_angles_rad(first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatArray:
@@ -88,11 +74,8 @@ def sensor_pose(x_m: float, y_m: float, z_m: float, roll_rad: float, pitch_rad: 
     values = (x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad, gimbal_roll_rad, gimbal_pitch_rad)
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"sensor_pose needs finite pose and gimbal angles (got {values})")
-    R_body = rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
-    mount_body = np.array([rover.lidar_forward_m, 0.0, rover.lidar_height_m])
-    p = np.array([x_m, y_m, z_m]) + R_body @ mount_body
-    R = R_body @ rot_x(gimbal_roll_rad) @ rot_y(gimbal_pitch_rad)
-    return R, p
+    return sensor_transform(x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad, gimbal_roll_rad, gimbal_pitch_rad,
+                            rover.lidar_forward_m, rover.lidar_height_m)
 
 
 def beam_dirs(R: FloatArray, first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatArray:
