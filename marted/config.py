@@ -321,6 +321,11 @@ class PerceptionConfig(Section):
     # before it stands rim_min_height_m above the ground and rim_min_prominence_m above the
     # returns 7-16 cm before it (a narrow rim ridge, not a broad crest), on at least
     # rim_min_lines lines of sight. A crater found only so is reported hidden_crater_depth_m deep.
+    # The rim-shadow cue finds craters hidden behind their rim from 0.35 m (thesis test at 2.5 m:
+    # 100 % with it, 80 % without) but in whole missions it also marks false craters in dips and
+    # along walls that close the way (seeds 100-119: 8/20 missions succeed with it, 14/20 without).
+    # Off by default until it tells those apart; the thesis-test campaign turns it on.
+    rim_shadow_cue: bool = False
     rim_shadow_min_gap_m: Pos = 0.2
     rim_shadow_max_gap_m: Pos = 0.7
     rim_min_height_m: Pos = 0.006
@@ -344,10 +349,11 @@ class PlanningConfig(Section):
     # Tier 3 crosses concave cells shallower than rover.wheel_clearance_m at this cost per metre.
     tier3_concave_cost: Annotated[float, Field(ge=1)] = 5.0
     # Crater depths are lower bounds (the floor is rarely in view): tier 3 crosses a concave
-    # cell only when depth x this factor is below rover.wheel_clearance_m. Measured in sim
-    # missions the seen depth is 1.5-4.3x short of the true one and does not tell deep from
-    # shallow craters (133 mm seen as 31 mm, 53 mm as 33 mm), so the default 4.0 puts every
-    # crater the detector reports (>= perception.crater_min_depth_m = 25 mm) out of reach.
+    # cell only when depth x this factor is below rover.wheel_clearance_m. In sim missions the
+    # depth seen is 1.5-4.3x short of the true one and does not tell deep craters from shallow
+    # ones (133 mm seen as 31 mm, 53 mm as 33 mm; at 2.0 a 109 mm crater seen as 43 mm was
+    # crossed and a wheel went in): 4.0 keeps every crater the detector reports (seen depth
+    # >= perception.crater_min_depth_m, 25 mm) an obstacle.
     tier3_depth_safety_factor: Annotated[float, Field(ge=1)] = 4.0
     # Unknown cells: "traversable" at unknown_cost_factor per metre (the arena is mostly free and
     # every sweep replans), or "blocked" (treated as convex obstacles and inflated).

@@ -5,6 +5,11 @@ two modes. ``turn``: spin in place toward the next leg's heading until within a 
 ``drive``: follow the straight leg with a speed profile that can still stop at the waypoint
 (v = sqrt(2 a s)) and a steering term on heading error and cross-track error, so odometry
 drift is corrected toward the planned line rather than accumulated.
+
+A leg can also be driven in **reverse**: the rover keeps its back to the leg's direction and
+moves backwards along it (backing out along the path just driven, where there is no room to
+turn). A skid-steer rover is a unicycle, symmetric in the direction of travel: with the motion
+direction (yaw + pi) in place of the yaw, the same heading and cross-track law steers it.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ class FollowParams:
     k_turn: float = 3.0  # 1/s: heading error -> turn rate while turning in place
     min_turn_rate_rad_s: float = math.radians(4.0)
     min_speed_m_s: float = 0.03
+    # Backing up the LIDAR sees nothing ahead of the motion: slower, over ground already driven.
+    reverse_speed_m_s: float = 0.2
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,12 +60,15 @@ def follow_step(
     start_xy: tuple[float, float], goal_xy: tuple[float, float],
     p: FollowParams, turning: bool,
     final_yaw_rad: float | None = None,
+    reverse: bool = False,
 ) -> FollowCommand:
     """One control step toward ``goal_xy`` along the leg from ``start_xy``.
 
     ``turning`` is the caller's mode memory: True until the heading is within tolerance at the
     start of a leg (hysteresis: a leg is not re-entered into turn mode for small errors).
     With ``final_yaw_rad``, a leg of zero length becomes a pure turn to that yaw.
+    With ``reverse`` the rover drives the leg backwards: it aligns its back with the leg
+    (heading error against yaw + pi) and commands a negative speed.
     """
     sx, sy = start_xy
     gx, gy = goal_xy
@@ -73,20 +83,28 @@ def follow_step(
         return _turn(e, p, 0.0, 0.0)
     ux, uy = dx / length, dy / length
     heading = math.atan2(uy, ux)
+    # The direction the body must face: the leg's, or its opposite when backing along it.
+    facing = wrap_pi(heading + math.pi) if reverse else heading
     # Along-track remaining and cross-track (positive: rover left of the line).
     rx, ry = x_m - sx, y_m - sy
     along = rx * ux + ry * uy
     cross = -rx * uy + ry * ux
     remaining = length - along
-    e = wrap_pi(heading - yaw_rad)
+    e = wrap_pi(facing - yaw_rad)
     if remaining <= p.arrive_tolerance_m:
         return FollowCommand(0.0, 0.0, "arrived", e, cross, remaining)
     if (turning or abs(e) > math.radians(30.0)) and abs(e) > p.heading_tolerance_rad:
         return _turn(e, p, cross, remaining)
     # Steer back to the line: aim at the heading that closes the cross-track error.
-    v = min(p.max_speed_m_s, math.sqrt(2.0 * p.max_accel_m_s2 * max(remaining, 0.0)))
+    v_max = min(p.max_speed_m_s, p.reverse_speed_m_s) if reverse else p.max_speed_m_s
+    v = min(v_max, math.sqrt(2.0 * p.max_accel_m_s2 * max(remaining, 0.0)))
     v = max(v, p.min_speed_m_s) * max(0.0, math.cos(e))
-    omega = p.k_heading * e - p.k_cross * cross * (1.0 if v >= 0 else -1.0)
+    # The motion direction turns with the yaw either way, so the same law closes the error:
+    # turning clockwise moves a rover left of the line (cross > 0) back to the right of its
+    # motion, forwards or backwards.
+    omega = p.k_heading * e - p.k_cross * cross
+    if reverse:
+        v = -v
     omega = max(-p.max_turn_rate_rad_s, min(p.max_turn_rate_rad_s, omega))
     left, right = _wheels(v, omega, p.track_m)
     return FollowCommand(left, right, "drive", e, cross, remaining)

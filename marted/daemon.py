@@ -31,20 +31,31 @@ from marted.control import FollowCommand, FollowParams, follow_step
 from marted.hal import DeviceError, Devices
 from marted.localization.matching import Fix, Localizer
 from marted.localization.tracker import PoseTracker
-from marted.messages import Attitude, DriveCommand, LidarScan, OccupancyGrid, Pose2D, Waypoint, WheelOdometry
+from marted.messages import (
+    Attitude,
+    DriveCommand,
+    LidarScan,
+    OccupancyGrid,
+    PointCloud,
+    Pose2D,
+    Waypoint,
+    WheelOdometry,
+)
 from marted.perception.detect import detect_sweep
 from marted.perception.grid import arena_grid, mark_detection
 from marted.perception.result import Detection, PerceptionError, arena_region
 from marted.perception.sweep import assemble_sweep, ground_range_pitches, pose_interpolator
 from marted.planning.planner import PlanningError, PlanResult
 from marted.planning.replan import Replanner
-from marted.planning.tiers import build_tier_maps
+from marted.planning.tiers import TierMaps, build_tier_maps
 from marted.sdnotify import Notifier
 from marted.tasks import TaskRunner, TaskSpec
 
 log = structlog.get_logger(__name__)
 
 T = TypeVar("T")
+_LIDAR_CHECK_S = 1.0  # idle LIDAR link check period
+_ODOMETRY_STALE_S = 0.3  # odometry older than this while the daemon drives: a drive fault
 _HISTORY = 2000  # poses and attitudes kept for sweep assembly (>= 10 s at 62.5 Hz)
 
 
@@ -62,6 +73,7 @@ class Leg:
     goal_xy: tuple[float, float]
     final_yaw_rad: float | None = None
     turning: bool = True
+    reverse: bool = False
     done: asyncio.Event = field(default_factory=asyncio.Event)
     last: FollowCommand | None = None
 
@@ -77,6 +89,8 @@ class Metrics:
     residual_tilt_rad: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
     imu_samples: int = 0
     imu_rejected: int = 0
+    # How long after its device time each IMU sample was integrated (ms): the 16 ms loop's lateness.
+    attitude_lateness_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     sweeps: int = 0
     plans: int = 0
     replans: int = 0
@@ -116,7 +130,8 @@ class Daemon:
         self.grid: OccupancyGrid = self.base_grid
         self.detections: list[Detection] = []
         self.replanner = Replanner(config.rover, config.planning)
-        self._turn_maps: tuple[OccupancyGrid, Any] | None = None
+        # Tier-1 maps of the current grid for turn and reverse checks (key: unknown blocked).
+        self._turn_maps: dict[bool, tuple[OccupancyGrid, TierMaps]] = {}
         # Drive.
         r = config.rover
         self.follow_params = FollowParams(r.max_speed_m_s, r.max_accel_m_s2, math.radians(r.max_turn_rate_dps),
@@ -144,6 +159,8 @@ class Daemon:
             TaskSpec("lidar", 0.0, 30.0, self._lidar_step),
             TaskSpec("drive", t.drive_period_ms, t.drive_budget_ms, self._drive_step),
             TaskSpec("watchdog", t.watchdog_period_ms, 5.0, self._watchdog_step),
+            *([TaskSpec("recorder", float(self.config.recording.flush_ms), 20.0, self._recorder_step)]
+              if self.recorder is not None else []),
         ]
 
     async def start(self) -> None:
@@ -237,6 +254,7 @@ class Daemon:
         att = ahrs.to_attitude(new, sample.t_s, self.ahrs_params)
         self.attitude = att
         self.attitudes.append(att)
+        self.metrics.attitude_lateness_ms.append(1000.0 * (self.clock.now_s() - sample.t_s))
 
     async def _gimbal_step(self) -> None:
         att, st = self.attitude, self.ahrs_state
@@ -252,12 +270,29 @@ class Daemon:
         if "gimbal" in self.faults:
             self.clear_fault("gimbal")
         if self.recorder is not None:
-            self.recorder.gimbal(self.devices.gimbal.state())
+            g = self.devices.gimbal.state()
+            self.recorder.gimbal(g)
+            r = self.config.rover
+            self.recorder.transform(g.t_s, "base_link", "lidar", (r.lidar_forward_m, 0.0, r.lidar_height_m),
+                                    (g.roll_rad, g.pitch_rad, 0.0))
 
     async def _lidar_step(self) -> None:
         if self._scan_wanted <= 0:
             self._scan_request.clear()
-            await self._scan_request.wait()
+            try:
+                await asyncio.wait_for(self._scan_request.wait(), _LIDAR_CHECK_S)
+                return
+            except TimeoutError:
+                pass
+            # Nobody needs scans: take one anyway now and then, so a lost sensor is a fault
+            # before the mission needs it, and a recovered one clears it.
+            try:
+                await self.devices.lidar.scan()
+            except DeviceError as err:
+                self.set_fault("lidar", str(err))
+                return
+            if "lidar" in self.faults:
+                self.clear_fault("lidar")
             return
         try:
             scan = await self.devices.lidar.scan()
@@ -292,12 +327,16 @@ class Daemon:
             self.poses.append(replace(pose, t_s=now))
             if self.recorder is not None:
                 self.recorder.pose(pose)
+                att = self.attitude
+                roll, pitch = (att.roll_rad, att.pitch_rad) if att is not None else (0.0, 0.0)
+                self.recorder.transform(now, "arena", "base_link", (pose.x_m, pose.y_m, 0.0),
+                                        (roll, pitch, pose.yaw_rad))
         left = right = 0.0
         leg = self.leg
         blocked = bool(self.faults) or self.paused or self.estopped
         if leg is not None and pose is not None and not blocked and not leg.done.is_set():
             cmd = follow_step(pose.x_m, pose.y_m, pose.yaw_rad, leg.start_xy, leg.goal_xy, self.follow_params,
-                              leg.turning, leg.final_yaw_rad)
+                              leg.turning, leg.final_yaw_rad, leg.reverse)
             leg.last = cmd
             if cmd.mode == "drive":
                 leg.turning = False
@@ -320,13 +359,21 @@ class Daemon:
         stale_s = self.config.imu.stale_after_ms / 1000.0
         if self.last_imu_t_s > -math.inf and now - self.last_imu_t_s > stale_s and "imu" not in self.faults:
             self.set_fault("imu", f"no IMU sample for {1000 * (now - self.last_imu_t_s):.0f} ms")
-        faults = self.odometry.faults if self.odometry is not None else ()
-        if faults:
-            self.set_fault("drive", ", ".join(faults))
+        problems = list(self.odometry.faults) if self.odometry is not None else []
+        if self._last_odom_t_s > -math.inf and now - self._last_odom_t_s > _ODOMETRY_STALE_S:
+            problems.append(f"no odometry for {1000 * (now - self._last_odom_t_s):.0f} ms")
+        if problems:
+            self.set_fault("drive", ", ".join(problems))
         elif "drive" in self.faults:
             self.clear_fault("drive")
         if self.runner.healthy(now) and "imu" not in self.faults:
             self.notifier.watchdog()
+
+    async def _recorder_step(self) -> None:
+        # Attitude at the flush rate (the raw IMU samples are all recorded by the attitude task).
+        if self.attitude is not None:
+            self.recorder.attitude(self.attitude)
+        self.recorder.tick()
 
     # ------------------------------------------------------------------ helpers for the mission
     async def offload(self, fn: Callable[..., T], *args: Any) -> T:
@@ -434,6 +481,8 @@ class Daemon:
             log.warning("no_fix", reason=fix.reason)
             return fix
         self.metrics.fixes += 1
+        if self.recorder is not None:
+            self.recorder.pose(Pose2D(scan.t_s, fix.x_m, fix.y_m, fix.yaw_rad, fix.cov), channel="/fix")
         truth = self._sensor_truth(scan.t_s)
         if truth is not None:
             self.metrics.fix_errors_m.append(math.hypot(fix.x_m - truth[0], fix.y_m - truth[1]))
@@ -500,8 +549,12 @@ class Daemon:
         pose_at = pose_interpolator(poses, atts)
         region = arena_region(self.arena.length_m, self.arena.width_m, 0.15)
 
+        clouds: list[PointCloud] = []
+
         def work() -> Detection:
             sweep = assemble_sweep(scans, pose_at, self.config.rover)
+            if self.recorder is not None:
+                clouds.append(PointCloud(scans[-1].t_s, sweep.cloud(), sweep.sensor_xyz_m()))
             return detect_sweep(sweep, self.config.perception, region)
 
         try:
@@ -513,6 +566,10 @@ class Daemon:
         self.detections.append(detection)
         self.grid = mark_detection(self.grid, detection)
         if self.recorder is not None:
+            for cloud in clouds:
+                self.recorder.cloud(cloud)
+            # The exact poses the scans were placed with: replay rebuilds the sweep from them.
+            self.recorder.sweep(scans[-1].t_s, scans, [pose_at(s.t_s) for s in scans])
             self.recorder.obstacles(self.clock.now_s(), detection.obstacles)
             self.recorder.grid(self.grid)
         log.info("sweep", obstacles=len(detection.obstacles),
@@ -532,13 +589,19 @@ class Daemon:
         if result.ok:
             self.metrics.planned_paths.append([(w.x_m, w.y_m) for w in result.waypoints])
             if self.recorder is not None:
-                self.recorder.plan(self.clock.now_s(), result.waypoints)
+                self.recorder.plan(self.clock.now_s(), result.waypoints, start=start, goal_yaw_rad=goal_yaw_rad)
         return result
 
     async def drive_leg(self, start_xy: tuple[float, float], goal_xy: tuple[float, float],
-                        final_yaw_rad: float | None = None, timeout_s: float = 60.0) -> None:
-        """Turn toward ``goal_xy`` and drive there (or only turn to ``final_yaw_rad``)."""
-        leg = Leg(start_xy, goal_xy, final_yaw_rad)
+                        final_yaw_rad: float | None = None, timeout_s: float = 60.0,
+                        reverse: bool = False) -> None:
+        """Turn toward ``goal_xy`` and drive there (or only turn to ``final_yaw_rad``).
+
+        With ``reverse`` the rover backs along the leg without a turn in place first (it steers
+        onto the line while moving, and spins only when more than 30 deg off): the leg retraces
+        ground it drove, where there may be no room to turn.
+        """
+        leg = Leg(start_xy, goal_xy, final_yaw_rad, turning=not reverse, reverse=reverse)
         self.leg = leg
         try:
             try:
@@ -556,13 +619,41 @@ class Daemon:
             raise MissionFault({"pose": "no pose to turn from"})
         await self.drive_leg((pose.x_m, pose.y_m), (pose.x_m, pose.y_m), yaw_rad, timeout_s=30.0)
 
-    def can_turn_at(self, x_m: float, y_m: float) -> bool:
-        """Whether the rover may turn in place here on the current map (tier-1 Turn Grid)."""
-        if self._turn_maps is None or self._turn_maps[0] is not self.grid:
-            self._turn_maps = (self.grid, build_tier_maps(self.grid, 1, self.config.rover, self.config.planning))
+    def can_turn_at(self, x_m: float, y_m: float, *, seen_only: bool = False) -> bool:
+        """Whether the rover may turn in place here on the current map (tier-1 Turn Grid).
+
+        With ``seen_only`` unknown cells count as obstacles (the turn must sweep seen ground).
+        """
+        free = self._tier1_maps(seen_only).turn_free
         r, c = self.grid.cell_of(x_m, y_m)
-        free = self._turn_maps[1].turn_free
         return 0 <= r < free.shape[0] and 0 <= c < free.shape[1] and bool(free[r, c])
+
+    def can_back_along(self, start_xy: tuple[float, float], end_xy: tuple[float, float],
+                       step_m: float = 0.025, *, seen_only: bool = True) -> bool:
+        """Whether a straight leg between the points stays on Forward-free ground (tier 1).
+
+        With ``seen_only`` (the default) unknown cells count as obstacles: backing up, the
+        LIDAR looks the other way, so the rover must not back onto ground no sweep has seen
+        (unless it is retracing ground it has just driven over).
+        """
+        free = self._tier1_maps(seen_only).forward_free
+        (x0, y0), (x1, y1) = start_xy, end_xy
+        n = max(1, math.ceil(math.hypot(x1 - x0, y1 - y0) / step_m))
+        for k in range(n + 1):
+            r, c = self.grid.cell_of(x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n)
+            if not (0 <= r < free.shape[0] and 0 <= c < free.shape[1] and free[r, c]):
+                return False
+        return True
+
+    def _tier1_maps(self, seen_only: bool) -> TierMaps:
+        cached = self._turn_maps.get(seen_only)
+        if cached is None or cached[0] is not self.grid:
+            planning = self.config.planning
+            if seen_only:
+                planning = planning.model_copy(update={"unknown_policy": "blocked"})
+            cached = (self.grid, build_tier_maps(self.grid, 1, self.config.rover, planning))
+            self._turn_maps[seen_only] = cached
+        return cached[1]
 
     def pose(self) -> Pose2D:
         p = self.tracker.pose()

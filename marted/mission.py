@@ -9,6 +9,10 @@ Any fault (stale IMU, lost LIDAR, CAN fault, no path, operator pause or e-stop) 
 current primitive with :class:`marted.daemon.MissionFault`: the drive is already at zero (the
 drive task sends zero while a fault is active); the mission waits in ``safe_stop`` until the
 fault clears, relocalizes and resumes the leg it was on. An e-stop is final for the run.
+
+No path is handled in the travel itself: other dig or dump points first, then backing up along
+the way just driven to a place where the rover can turn, a new sweep there and a new plan;
+only when none of that finds a way does the mission abort (see :meth:`Mission._travel`).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from dataclasses import dataclass, field
 
 import structlog
 
+from marted.config import Config
 from marted.daemon import Daemon, MissionFault
 from marted.planning.planner import PlanResult
 
@@ -40,6 +45,48 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def _turn_clearance_m(cfg: Config) -> float:
+    """How far from a wall the rover stops to turn in place: its half-diagonal and 0.1 m."""
+    r = cfg.rover
+    return 0.5 * math.hypot(r.length_m, r.width_m) + 0.1
+
+
+def dig_candidates(cfg: Config) -> list[tuple[float, float]]:
+    """Where to dig, best first: the middle of the mining area, then a ring of points around it.
+
+    All keep a turn-in-place clearance from the walls; the others serve when obstacles (true
+    or falsely detected) close the way to the first (goal enclosed or blocked).
+    """
+    a = cfg.arena
+    turn_r = _turn_clearance_m(cfg)
+    x_mid = a.obstacle_zone_end_m + 0.5 * (a.length_m - a.obstacle_zone_end_m)
+    y_mid = 0.5 * a.width_m
+    dx = min(0.6, 0.5 * (a.length_m - a.obstacle_zone_end_m) - turn_r)
+    dy = min(0.7, 0.5 * a.width_m - turn_r)
+    points = [(x_mid, y_mid)]
+    if dx > 0.0 and dy > 0.0:
+        for ox, oy in ((-dx, 0.0), (0.0, -dy), (0.0, dy), (-dx, -dy), (-dx, dy), (dx, 0.0), (dx, -dy), (dx, dy)):
+            points.append((x_mid + ox, y_mid + oy))
+    return points
+
+
+def dump_candidates(cfg: Config) -> list[tuple[float, float]]:
+    """Where to dump (facing the bin at the starting-end wall, yaw pi), best first.
+
+    The rover's back end stays clear of the wall by the turn clearance; off-centre points keep
+    the rover's whole width in front of the bin.
+    """
+    a, r = cfg.arena, cfg.rover
+    turn_r = _turn_clearance_m(cfg)
+    lo = max(a.bin.y_min_m + 0.5 * r.width_m, turn_r)
+    hi = min(a.bin.y_max_m - 0.5 * r.width_m, a.width_m - turn_r)
+    mid = min(max(0.5 * (a.bin.y_min_m + a.bin.y_max_m), lo), hi) if hi >= lo else 0.5 * a.width_m
+    points = [(turn_r, mid)]
+    if hi > lo:
+        points += [(turn_r, lo + 0.25 * (hi - lo)), (turn_r, lo + 0.75 * (hi - lo))]
+    return points
+
+
 class MissionAborted(Exception):
     """The mission cannot go on (e-stop, abort, or a fault that never cleared)."""
 
@@ -47,7 +94,15 @@ class MissionAborted(Exception):
 class Mission:
     # How far apart sweeps are taken while crossing the obstacle area: a sweep covers about 3 m.
     SWEEP_SPACING_M = 1.2
+    # A leg heading further than this from the last sweep's heading needs a sweep of its own.
+    SWEEP_SECTOR_RAD = math.radians(30.0)
     MAX_FIX_ATTEMPTS = 4
+    # No path: how often one travel may back up to a place to turn and plan again.
+    MAX_NO_PATH_RECOVERIES = 3
+    MAX_BACKUP_M = 1.2
+    BACKUP_STEP_M = 0.05
+    # Reverse legs only when the rover already faces along them this closely (no spin first).
+    BACKUP_ALIGN_RAD = math.radians(10.0)
     FAULT_RECOVERY_TIMEOUT_S = 60.0
 
     def __init__(self, daemon: Daemon) -> None:
@@ -56,13 +111,8 @@ class Mission:
         self.result = MissionResult()
         self.t0_s = 0.0
         self.aborted = False
-        a, r = self.cfg.arena, self.cfg.rover
-        # Where to dig and where to dump: inside the mining area, and facing the bin at the
-        # starting-end wall with the rover's back end clear of the wall.
-        self.dig_xy = (a.obstacle_zone_end_m + 0.5 * (a.length_m - a.obstacle_zone_end_m), 0.5 * a.width_m)
-        bin_y = 0.5 * (a.bin.y_min_m + a.bin.y_max_m)
-        turn_r = 0.5 * math.hypot(r.length_m, r.width_m) + 0.1
-        self.dump_xy = (turn_r, min(max(bin_y, turn_r), a.width_m - turn_r))
+        self.dig_points = dig_candidates(self.cfg)
+        self.dump_points = dump_candidates(self.cfg)
         self.dump_yaw_rad = math.pi
 
     def state(self, name: str, detail: str = "") -> None:
@@ -169,13 +219,21 @@ class Mission:
         self.state("face_obstacles")
         await self.d.turn_to(0.0)
         await self._relocalize()
-        await self._travel(self.dig_xy, 0.0, sweep_ahead=True)
+        reached = await self._travel(self.dig_points, 0.0, sweep_ahead=True)
+        self._prefer(self.dig_points, reached)
 
     async def _to_bin(self) -> None:
         self.state("face_start")
         await self.d.turn_to(math.pi)
         await self._relocalize()
-        await self._travel(self.dump_xy, self.dump_yaw_rad, sweep_ahead=True)
+        reached = await self._travel(self.dump_points, self.dump_yaw_rad, sweep_ahead=True)
+        self._prefer(self.dump_points, reached)
+
+    @staticmethod
+    def _prefer(points: list[tuple[float, float]], reached: tuple[float, float]) -> None:
+        """Try the goal reached last time first next time: its way is known."""
+        points.remove(reached)
+        points.insert(0, reached)
 
     def _in_obstacle_band(self, x_m: float) -> bool:
         a = self.cfg.arena
@@ -186,62 +244,144 @@ class Mission:
         # Snapped to the planner's 45 deg headings, so a plan can start straight even where the
         # rover has no room to turn again.
         snapped = round(heading_rad / (math.pi / 4)) * (math.pi / 4)
-        await self.d.turn_to(snapped)
+        pose = self.d.pose()
+        if self.d.can_turn_at(pose.x_m, pose.y_m):
+            await self.d.turn_to(snapped)
+        else:
+            # No room to turn here: look where the rover faces (its next leg leaves straight).
+            snapped = pose.yaw_rad
         self.state("sweep")
         await self.d.sweep()
         pose = self.d.pose()
         return pose.x_m, pose.y_m, snapped
 
-    async def _travel(self, goal_xy: tuple[float, float], goal_yaw_rad: float, sweep_ahead: bool) -> None:
+    async def _plan_any(self, goals: list[tuple[float, float]], goal_yaw_rad: float
+                        ) -> tuple[PlanResult, tuple[float, float]]:
+        """Plan to the first goal that has a path; else the first goal's failure."""
+        failed: tuple[PlanResult, tuple[float, float]] | None = None
+        for goal in goals:
+            self.state("plan", f"to ({goal[0]:.2f}, {goal[1]:.2f})")
+            plan = await self.d.plan(goal, goal_yaw_rad)
+            if plan.ok:
+                return plan, goal
+            failed = failed or (plan, goal)
+        if failed is None:
+            raise MissionAborted("no goal to plan to")
+        return failed
+
+    async def _travel(self, goals: list[tuple[float, float]], goal_yaw_rad: float,
+                      sweep_ahead: bool) -> tuple[float, float]:
         """Sweep, plan, drive; sweep again and replan as the rover moves into ground not yet seen.
 
         A sweep sees about 3 m ahead within a few tens of degrees of its heading, so a leg
         that leaves that sector, or runs on for more than ``SWEEP_SPACING_M`` through the
         obstacle band, is cut short for a new sweep and a new plan (thesis 5: replanning
-        when a new sweep changes the map).
+        when a new sweep changes the map). ``goals`` are alternatives, best first; returns
+        the one reached.
+
+        No path: a sweep only ever adds obstacles and hidden ground to the map, so looking
+        again from the same place cannot open a way. What can is a place to turn: a new sweep
+        may have put the rover where it cannot turn in place any more, and the planner's
+        paths turn only where there is room. The rover then backs up along the way it came
+        (or straight back) to the nearest seen ground where it can turn, sweeps facing the
+        goal from there and plans again; only with no such place, or after
+        ``MAX_NO_PATH_RECOVERIES``, does it give up.
         """
         last_sweep: tuple[float, float, float] | None = None
+        trail: list[tuple[float, float]] = []
         no_path = 0
+        goal_xy = goals[0]
         while True:
             pose = self.d.pose()
             if math.hypot(goal_xy[0] - pose.x_m, goal_xy[1] - pose.y_m) < 0.08:
                 await self.d.turn_to(goal_yaw_rad)
-                return
+                return goal_xy
             if sweep_ahead and self._in_obstacle_band(pose.x_m) and (
                     last_sweep is None
                     or math.hypot(pose.x_m - last_sweep[0], pose.y_m - last_sweep[1]) > 0.8 * self.SWEEP_SPACING_M):
                 last_sweep = await self._sweep_facing(math.atan2(goal_xy[1] - pose.y_m, goal_xy[0] - pose.x_m))
-            self.state("plan", f"to ({goal_xy[0]:.2f}, {goal_xy[1]:.2f})")
-            plan = await self.d.plan(goal_xy, goal_yaw_rad)
+            plan, goal_xy = await self._plan_any([goal_xy] + [g for g in goals if g != goal_xy], goal_yaw_rad)
             if not plan.ok:
                 no_path += 1
                 self.d.set_fault("planning", f"no path: {plan.reason}")
                 self.d.clear_fault("planning")
-                if no_path >= 3:
-                    raise MissionAborted(f"no path to {goal_xy}: {plan.reason}")
-                # Look again from here: the map may hold a false obstacle.
                 self.state("safe_stop", f"no path: {plan.reason}")
                 self.result.safe_stops.append((self.elapsed_s(), f"no path: {plan.reason}"))
-                await self.d.sweep()
+                if no_path > self.MAX_NO_PATH_RECOVERIES or not await self._back_up(trail):
+                    raise MissionAborted(f"no path to {goal_xy}: {plan.reason}")
+                pose = self.d.pose()
+                last_sweep = await self._sweep_facing(math.atan2(goal_xy[1] - pose.y_m, goal_xy[0] - pose.x_m))
                 continue
-            no_path = 0
             if sweep_ahead and len(plan.waypoints) >= 2 and self._in_obstacle_band(pose.x_m):
                 first = plan.waypoints[1]
                 leg_heading = math.atan2(first.y_m - pose.y_m, first.x_m - pose.x_m)
-                if last_sweep is not None and abs(_wrap(leg_heading - last_sweep[2])) > math.radians(30):
+                if last_sweep is not None and abs(_wrap(leg_heading - last_sweep[2])) > self.SWEEP_SECTOR_RAD \
+                        and self.d.can_turn_at(pose.x_m, pose.y_m):
                     # The first leg heads where the last sweep did not look: look there first.
                     last_sweep = await self._sweep_facing(leg_heading)
                     continue
-            outcome = await self._follow(plan, sweep_ahead, last_sweep)
+            outcome = await self._follow(plan, sweep_ahead, last_sweep, trail)
             if outcome == "arrived":
                 await self.d.turn_to(goal_yaw_rad)
                 await self._relocalize()
                 pose = self.d.pose()
                 if math.hypot(goal_xy[0] - pose.x_m, goal_xy[1] - pose.y_m) < 0.15:
-                    return
+                    return goal_xy
+
+    async def _back_up(self, trail: list[tuple[float, float]]) -> bool:
+        """Reverse to the nearest place where the rover can turn; False if there is none.
+
+        Candidates, each a straight reverse leg checked on the map's tier-1 Forward Grid: back
+        along the last leg driven (``trail``: where each leg started, oldest first) while the
+        rover still faces along it, and straight back along its current heading, where
+        unknown cells count as obstacles (the LIDAR looks the other way).
+        """
+        pose = self.d.pose()
+        here = (pose.x_m, pose.y_m)
+        if self.d.can_turn_at(*here):
+            # Room to turn already: the planner had every heading here and found no way.
+            return False
+        back = _wrap(pose.yaw_rad + math.pi)
+        # (end, whether the leg retraces the last leg driven): ground the rover has just driven
+        # over is clear for it, whatever later sweeps marked as hidden there.
+        ends: list[tuple[tuple[float, float], bool]] = []
+        for x, y in reversed(trail):
+            if math.hypot(x - here[0], y - here[1]) > 0.1:
+                ends.append(((x, y), True))
+                break
+        ends.append(((here[0] + self.MAX_BACKUP_M * math.cos(back),
+                      here[1] + self.MAX_BACKUP_M * math.sin(back)), False))
+        for end, driven in ends:
+            dx, dy = end[0] - here[0], end[1] - here[1]
+            length = math.hypot(dx, dy)
+            # The follower backs without a turn in place only when it already faces along the leg.
+            if abs(_wrap(math.atan2(dy, dx) - back)) > self.BACKUP_ALIGN_RAD:
+                continue
+            d_m = self.BACKUP_STEP_M
+            while d_m <= length + 1e-9:
+                point = (here[0] + dx * d_m / length, here[1] + dy * d_m / length)
+                if not self.d.can_back_along(here, point, seen_only=not driven):
+                    break
+                # A turn as the planner would turn there (hidden ground at its cost, not blocked):
+                # the whole way back is on seen ground, the turn circle mostly too.
+                if self.d.can_turn_at(*point):
+                    # A little further where that is still clear: the turn circle's edge is
+                    # no place to stop with a few centimetres of odometry drift.
+                    further = (here[0] + dx * (d_m + 0.1) / length, here[1] + dy * (d_m + 0.1) / length)
+                    if d_m + 0.1 <= length and self.d.can_back_along(here, further, seen_only=not driven) \
+                            and self.d.can_turn_at(*further):
+                        point, d_m = further, d_m + 0.1
+                    self.state("back_up", f"{d_m:.2f} m to ({point[0]:.2f}, {point[1]:.2f})")
+                    await self.d.drive_leg(here, point, reverse=True)
+                    await self._relocalize()
+                    return True
+                d_m += self.BACKUP_STEP_M
+        log.warning("no_place_to_turn", x_m=round(here[0], 3), y_m=round(here[1], 3))
+        return False
 
     async def _follow(self, plan: PlanResult, sweep_ahead: bool,
-                      last_sweep: tuple[float, float, float] | None) -> str:
+                      last_sweep: tuple[float, float, float] | None,
+                      trail: list[tuple[float, float]]) -> str:
         """Drive the plan's legs, relocalizing at each waypoint; "replan" when a new sweep is due."""
         self.state("drive", f"{len(plan.waypoints) - 1} legs, tier {plan.tier}")
         wps = plan.waypoints
@@ -249,22 +389,31 @@ class Mission:
             pose = self.d.pose()
             target = (wps[i].x_m, wps[i].y_m)
             cut = False
-            if sweep_ahead and last_sweep is not None:
-                # Stop where the leg leaves the ground the last sweep covered well.
-                dx, dy = target[0] - pose.x_m, target[1] - pose.y_m
-                length = math.hypot(dx, dy)
+            dx, dy = target[0] - pose.x_m, target[1] - pose.y_m
+            length = math.hypot(dx, dy)
+            if sweep_ahead and last_sweep is not None and length > 1e-6:
                 covered = self.SWEEP_SPACING_M - math.hypot(pose.x_m - last_sweep[0], pose.y_m - last_sweep[1])
-                mid_x = pose.x_m + dx * min(1.0, max(covered, 0.0) / max(length, 1e-9))
-                if length > covered + 0.05 and self._in_obstacle_band(min(mid_x, target[0]) + 0.01) \
-                        and covered > 0.2:
-                    # Cut where the rover can turn to sweep (back along the leg if need be).
+                mid_x = pose.x_m + dx * min(1.0, max(covered, 0.0) / length)
+                in_band = self._in_obstacle_band(min(mid_x, target[0]) + 0.01)
+                if in_band and i > 1 and covered <= 0.2 and length > covered + 0.05:
+                    # This leg starts where the last sweep saw little: replan from this
+                    # waypoint, which sweeps first.
+                    return "replan"
+                if in_band and length > covered + 0.05:
+                    # Stop where the leg leaves the ground the last sweep covered well, at a
+                    # place where the rover can turn to sweep (back along the leg if need be);
+                    # with no such place, at the edge of the covered ground all the same: the
+                    # next sweep then looks straight ahead (a leg is never driven on through
+                    # ground no sweep has seen).
                     d_m = covered
                     while d_m > 0.2 and not self.d.can_turn_at(pose.x_m + dx * d_m / length,
                                                                pose.y_m + dy * d_m / length):
                         d_m -= 0.05
-                    if d_m > 0.2:
-                        target = (pose.x_m + dx * d_m / length, pose.y_m + dy * d_m / length)
-                        cut = True
+                    if d_m <= 0.2:
+                        d_m = max(covered, 0.05)
+                    target = (pose.x_m + dx * d_m / length, pose.y_m + dy * d_m / length)
+                    cut = True
+            trail.append((pose.x_m, pose.y_m))
             await self.d.drive_leg((pose.x_m, pose.y_m), target)
             await self._relocalize()
             if cut:

@@ -40,7 +40,8 @@ def detected_tolerance_m(truth: Truth) -> float:
 
 
 def scene_config(base: Config | None = None, rocks: int = 0, craters: int = 0) -> Config:
-    cfg = base or Config()
+    """The detection campaign's scenes: the rim-shadow cue is on (see PerceptionConfig)."""
+    cfg = base or Config().with_updates(perception={"rim_shadow_cue": True})
     return cfg.with_updates(sim={"terrain": {"rocks": rocks, "craters": craters}})
 
 

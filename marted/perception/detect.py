@@ -478,7 +478,7 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m:
         shadow = (noret > 0) & (count == 0)
         crater_mask = ndimage.binary_propagation(crater_mask, structure=_EIGHT, mask=crater_mask | shadow)
     rim_starts = np.zeros_like(count)
-    if sweep is not None:
+    if sweep is not None and config.rim_shadow_cue:
         rim_cells, rim_starts = _rim_shadows(
             sweep.rotations, sweep.positions_m, sweep.angles_rad, sweep.ranges_m, G, ox, oy, cell, block,
             rockish, config.rim_shadow_min_gap_m, config.rim_shadow_max_gap_m, config.rim_min_height_m,

@@ -66,7 +66,7 @@ def random_rmc_layout(seed: int, resolution_m: float = 0.05, arena: ArenaConfig 
 
 
 def boxed_goal(layout: Layout, goal_xy: tuple[float, float], inner_radius_m: float = 0.7,
-               wall_m: float = 0.15, opening_m: float = 1.0, crater_depth_m: float = 0.04) -> Layout:
+               wall_m: float = 0.15, opening_m: float = 1.0, crater_depth_m: float = 0.02) -> Layout:
     """The layout with a rock ring around ``goal_xy``; its opening (facing -x) is a shallow crater."""
     g = layout.grid
     cells = g.cells.copy()
