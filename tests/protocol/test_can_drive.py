@@ -130,14 +130,18 @@ async def test_controller_deadman_stops_wheels_when_commands_stop() -> None:
     async with bench() as b:
         await b.drive.stop()  # this test is the only sender now: raw frames from the third node
         codec = DriveCodec.from_file(DBC)
+        loop = asyncio.get_running_loop()
         for counter in range(1, 16):
             b.extra_bus.send(can.Message(arbitration_id=0x100, is_extended_id=False,
                                          data=codec.encode_command(0.4, 0.4, True, counter)))
+            last_sent_s = loop.time()
             await asyncio.sleep(0.05)
         assert b.emulator.wheel_speeds_m_s[0] == pytest.approx(0.4)
-        t = await wait_for(lambda: b.emulator.wheel_speeds_m_s == (0.0, 0.0), timeout_s=1.5)
+        # Timed from the last frame itself (a late wake-up after it must not shorten the figure).
+        t = loop.time() - last_sent_s
+        t += await wait_for(lambda: b.emulator.wheel_speeds_m_s == (0.0, 0.0), timeout_s=1.5)
         # Controller deadman 250 ms after the last frame, then a brake from 0.4 m/s at 3 m/s^2.
-        assert 0.25 + 0.4 / 3.0 - 0.06 < t < 0.25 + 0.4 / 3.0 + 0.15
+        assert 0.25 + 0.4 / 3.0 - 0.06 < t < 0.25 + 0.4 / 3.0 + 0.2
         assert b.emulator.deadman_trips == 1
 
 
