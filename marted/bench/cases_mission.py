@@ -12,7 +12,8 @@ def _mission_10min() -> Callable[[], object]:
     from marted.config import load
     from marted.simrun import run_mission
 
-    config = load("configs/sim.toml").with_updates(sim={"seed": 2})
+    # Seed 0 runs the whole 10 minutes (five dig-and-dump cycles).
+    config = load("configs/sim.toml").with_updates(sim={"seed": 0})
     return lambda: clock.run(run_mission(config), virtual=True)
 
 
