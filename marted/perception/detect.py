@@ -51,7 +51,7 @@ from marted.perception.result import (
     NoGroundError,
     PerceptionError,
     Region,
-    crop_cloud,
+    checked_cloud,
 )
 from marted.perception.sweep import Sweep
 
@@ -401,18 +401,7 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m:
     nothing; ``sweep`` is the ordered sweep the cloud came from (rim shadows, step 4). Raises
     :class:`NoGroundError` when there is no ground to compare with.
     """
-    pts_in = np.asarray(points_m)
-    if pts_in.size == 0:
-        raise NoGroundError("the cloud is empty", 0, 0)
-    if pts_in.ndim != 2 or pts_in.shape[1] != 3:
-        raise PerceptionError(f"a cloud is an N x 3 array of x, y, z in metres (got shape {pts_in.shape})")
-    n_in = int(pts_in.shape[0])
-    pts, finite = crop_cloud(pts_in, sensor_xyz_m, config.max_range_m, region)
-    rejected = n_in - finite
-    if finite == 0:
-        raise NoGroundError("the cloud has no finite points", n_in, 0)
-    if pts.shape[0] == 0:
-        raise NoGroundError(f"no points within {config.max_range_m} m of the sensor", n_in, finite)
+    pts, n_in, rejected = checked_cloud(points_m, sensor_xyz_m, config.max_range_m, region)
 
     cell = config.grid_resolution_m
     bc = max(1, round(config.ground_block_m / cell))
@@ -432,7 +421,7 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m:
                                      config.ground_tolerance_m, needed)
     if support == 0:
         raise NoGroundError(f"no flat surface within {config.ground_tolerance_m} m of z = {ground_z_m}",
-                            n_in, finite)
+                            n_in, n_in - rejected)
 
     sx, sy, sz = sensor_xyz_m
     resid, above, below, min_r, void = _residuals(

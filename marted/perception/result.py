@@ -129,3 +129,24 @@ def crop_cloud(points_m: FloatArray, sensor_xyz_m: tuple[float, float, float], m
     out, finite = _crop(pts, float(sensor_xyz_m[0]), float(sensor_xyz_m[1]), float(max_range_m) ** 2,
                         float(r.x_min_m), float(r.x_max_m), float(r.y_min_m), float(r.y_max_m))
     return np.asarray(out), int(finite)
+
+
+def checked_cloud(points_m: FloatArray, sensor_xyz_m: tuple[float, float, float], max_range_m: float,
+                  region: Region | None) -> tuple[FloatArray, int, int]:
+    """The input checks both pipelines share: (cropped finite points, points in, points rejected).
+
+    An empty, all-non-finite or out-of-range cloud has no ground: :class:`NoGroundError`; a
+    cloud of the wrong shape is a :class:`PerceptionError`.
+    """
+    pts_in = np.asarray(points_m)
+    if pts_in.size == 0:
+        raise NoGroundError("the cloud is empty", 0, 0)
+    if pts_in.ndim != 2 or pts_in.shape[1] != 3:
+        raise PerceptionError(f"a cloud is an N x 3 array of x, y, z in metres (got shape {pts_in.shape})")
+    n_in = int(pts_in.shape[0])
+    pts, finite = crop_cloud(pts_in, sensor_xyz_m, max_range_m, region)
+    if finite == 0:
+        raise NoGroundError("the cloud has no finite points", n_in, 0)
+    if pts.shape[0] == 0:
+        raise NoGroundError(f"no points within {max_range_m} m of the sensor", n_in, finite)
+    return pts, n_in, n_in - finite

@@ -26,9 +26,8 @@ from marted.perception.ground import ransac_tiles
 from marted.perception.result import (
     Detection,
     NoGroundError,
-    PerceptionError,
     Region,
-    crop_cloud,
+    checked_cloud,
 )
 from marted.perception.voxel import voxel_downsample
 
@@ -36,31 +35,20 @@ from marted.perception.voxel import voxel_downsample
 def detect_thesis(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m: tuple[float, float, float],
                   region: Region | None = None, ground_z_m: float = 0.0) -> Detection:
     """Rocks and craters by the thesis pipeline; raises :class:`NoGroundError` without ground."""
-    pts_in = np.asarray(points_m)
-    if pts_in.size == 0:
-        raise NoGroundError("the cloud is empty", 0, 0)
-    if pts_in.ndim != 2 or pts_in.shape[1] != 3:
-        raise PerceptionError(f"a cloud is an N x 3 array of x, y, z in metres (got shape {pts_in.shape})")
-    n_in = int(pts_in.shape[0])
-    pts, finite = crop_cloud(pts_in, sensor_xyz_m, config.max_range_m, region)
-    rejected = n_in - finite
-    if finite == 0:
-        raise NoGroundError("the cloud has no finite points", n_in, 0)
-    if pts.shape[0] == 0:
-        raise NoGroundError(f"no points within {config.max_range_m} m of the sensor", n_in, finite)
+    pts, n_in, rejected = checked_cloud(points_m, sensor_xyz_m, config.max_range_m, region)
 
     vox, _ = voxel_downsample(pts, config.voxel_m)
     tiles, candidate = ransac_tiles(vox, config.tile_m, config.obstacle_height_m, config.ransac_iterations,
                                     config.seed)
     if not bool(tiles.valid.any()):
-        raise NoGroundError("no tile holds a ground plane", n_in, finite)
+        raise NoGroundError("no tile holds a ground plane", n_in, n_in - rejected)
     # Ground must be near the expected level somewhere, or every "plane" is a wall or a roof.
     heights = [-(tiles.planes[i, j, 3] + tiles.planes[i, j, 0] * (tiles.x0_m + (i + 1) * tiles.stride_m)
                  + tiles.planes[i, j, 1] * (tiles.y0_m + (j + 1) * tiles.stride_m)) / tiles.planes[i, j, 2]
                for i, j in zip(*np.nonzero(tiles.valid), strict=True)]
     if not any(abs(h - ground_z_m) < config.ground_tolerance_m for h in heights):
         raise NoGroundError(f"no tile plane within {config.ground_tolerance_m} m of z = {ground_z_m}",
-                            n_in, finite)
+                            n_in, n_in - rejected)
 
     cand = vox[candidate]
     obstacles: list[Obstacle] = []
