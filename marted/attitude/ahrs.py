@@ -303,22 +303,25 @@ def update(state: AhrsState, sample: ImuSample, params: AhrsParams,
     return new
 
 
+def _predict_covariance(state: AhrsState, dt_s: float,
+                        p: AhrsParams) -> tuple[float, float, float, float, float, float]:
+    """Predict both two-state (angle, bias) filters, tilt and yaw: angle' = gyro - bias, the bias
+    a random walk. Returns (tilt P11, P12, P22, yaw P11, P12, P22)."""
+    q_angle = (p.gyro_noise_rad_s * dt_s) ** 2
+    q_bias = p.bias_walk_rad_s * p.bias_walk_rad_s * dt_s
+    p11, p12, p22 = state.p_tilt, state.p_tilt_bias, state.p_bias
+    y11, y12, y22 = state.p_yaw, state.p_yaw_bias, state.p_bias_z
+    return (p11 - 2.0 * dt_s * p12 + dt_s * dt_s * p22 + q_angle, p12 - dt_s * p22, p22 + q_bias,
+            y11 - 2.0 * dt_s * y12 + dt_s * dt_s * y22 + q_angle, y12 - dt_s * y22, y22 + q_bias)
+
+
 def _step_thesis(state: AhrsState, sample: ImuSample, dt_s: float, params: AhrsParams) -> AhrsState:
     gx, gy, gz = sample.gyro_dps
     wx, wy, wz = gx * _DEG, gy * _DEG, gz * _DEG
     # eqs. (20)-(22); the product's rounding is repaired every step.
     r = rot.orthonormalize(rot.mul(state.r, rot.rodrigues(wx * dt_s, wy * dt_s, wz * dt_s)))
     # No correction ever: the covariance only grows (what the mission's recalibration stops watch).
-    q_angle = (params.gyro_noise_rad_s * dt_s) ** 2
-    q_bias = params.bias_walk_rad_s * params.bias_walk_rad_s * dt_s
-    p11, p12, p22 = state.p_tilt, state.p_tilt_bias, state.p_bias
-    p11 = p11 - 2.0 * dt_s * p12 + dt_s * dt_s * p22 + q_angle
-    p12 = p12 - dt_s * p22
-    p22 = p22 + q_bias
-    y11, y12, y22 = state.p_yaw, state.p_yaw_bias, state.p_bias_z
-    y11 = y11 - 2.0 * dt_s * y12 + dt_s * dt_s * y22 + q_angle
-    y12 = y12 - dt_s * y22
-    y22 = y22 + q_bias
+    p11, p12, p22, y11, y12, y22 = _predict_covariance(state, dt_s, params)
     return AhrsState(
         r, state.bias_rad_s, p11, p12, p22, y11, y12, y22, sample.device_t_ms,
         sample.accel_g, 0.0, (wx, wy, wz), state.rate_mean_rad_s, (),
@@ -339,17 +342,7 @@ def _step_fused(state: AhrsState, sample: ImuSample, dt_s: float, p: AhrsParams,
     r7 = a6 * inc[1] + a7 * inc[4] + a8 * inc[7]
     r8 = a6 * inc[2] + a7 * inc[5] + a8 * inc[8]
 
-    # Predict both two-state filters: angle' = gyro - bias, bias a random walk.
-    q_angle = (p.gyro_noise_rad_s * dt_s) ** 2
-    q_bias = p.bias_walk_rad_s * p.bias_walk_rad_s * dt_s
-    p11, p12, p22 = state.p_tilt, state.p_tilt_bias, state.p_bias
-    p11 = p11 - 2.0 * dt_s * p12 + dt_s * dt_s * p22 + q_angle
-    p12 = p12 - dt_s * p22
-    p22 = p22 + q_bias
-    y11, y12, y22 = state.p_yaw, state.p_yaw_bias, state.p_bias_z
-    y11 = y11 - 2.0 * dt_s * y12 + dt_s * dt_s * y22 + q_angle
-    y12 = y12 - dt_s * y22
-    y22 = y22 + q_bias
+    p11, p12, p22, y11, y12, y22 = _predict_covariance(state, dt_s, p)
 
     # The gravity innovation: the small body-frame rotation that turns the predicted gravity
     # direction R^T (0, 0, -1) onto the measured one.
