@@ -329,8 +329,13 @@ async def test_bad_checksum_is_counted_and_that_scan_skipped() -> None:
         scans = before[-1:] + await scans_until(lidar, 9)
         assert lidar.stats.checksum_errors == 1 and emulator.stats.checksums_corrupted == 1
         assert lidar.stats.disconnects == 0
-        steps = np.diff([source_ms(emulator, s.device_t_ms) for s in scans])
-        assert sorted(steps.tolist()) == [25] * 8 + [50], "exactly the corrupted scan is missing"
+        assert lidar.stats.scans_dropped == 0
+        got = [source_ms(emulator, s.device_t_ms) for s in scans]
+        # A loaded machine can make the emulated head rotate past a scan (the source never makes it);
+        # compare with what the source made, not with a fixed 25 ms cadence.
+        made = sorted(t for t in source.sent if got[0] <= t <= got[-1])
+        missing = sorted(set(made) - set(got))
+        assert len(missing) == 1 and set(got) <= set(made), "exactly the corrupted scan is missing"
         for scan in scans:
             check_against_source(scan, source.sent[source_ms(emulator, scan.device_t_ms)])
 
