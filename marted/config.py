@@ -322,10 +322,9 @@ class PerceptionConfig(Section):
     # returns 7-16 cm before it (a narrow rim ridge, not a broad crest), on at least
     # rim_min_lines lines of sight. A crater found only so is reported hidden_crater_depth_m deep.
     # The rim-shadow cue finds craters hidden behind their rim from 0.35 m (thesis test at 2.5 m:
-    # 100 % with it, 80 % without) but in whole missions it also marks false craters in dips and
-    # along walls that close the way (seeds 100-119: 8/20 missions succeed with it, 14/20 without).
-    # Off by default until it tells those apart; the thesis-test campaign turns it on.
-    rim_shadow_cue: bool = False
+    # 100 % with it, 80 % without). Jumps ending at a wall's foot and far-rim shadows behind a
+    # crater already seen are not evidence (tools/detection_campaign.py --mission: mission sweeps).
+    rim_shadow_cue: bool = True
     rim_shadow_min_gap_m: Pos = 0.2
     rim_shadow_max_gap_m: Pos = 0.7
     rim_min_height_m: Pos = 0.006
@@ -334,6 +333,21 @@ class PerceptionConfig(Section):
     rim_step_min_m: Pos = 0.025
     rim_min_lines: Annotated[int, Field(ge=1)] = 6
     hidden_crater_depth_m: Annotated[float, Field(gt=0, le=0.5)] = 0.15
+    # Rim shadows and hidden bowls count only this close to an ordered sweep's heading.
+    hidden_max_bearing_deg: Annotated[float, Field(gt=0, le=180)] = 45.0
+    # Returns below the ground this close to a rock's cells are not crater evidence (the rock's
+    # flanks can lift the ground fit there); the rules keep craters and rocks further apart.
+    crater_rock_clearance_m: Annotated[float, Field(ge=0, le=0.5)] = 0.15
+    # Returns below the ground count as crater evidence within this range of the sensor only.
+    crater_max_range_m: Pos = 3.5
+    # Hidden bowls: a hole of hidden ground (see shadow_min_gap_m) of at most bowl_max_area_m2
+    # (a 475 mm crater covers 0.18 m2) whose far edge holds at least bowl_edge_cells cells (and
+    # bowl_edge_fraction of that edge) with returns bowl_edge_depth_m or more below the ground
+    # is a crater (0 cells: off).
+    bowl_edge_depth_m: Pos = 0.012
+    bowl_edge_cells: Annotated[int, Field(ge=0)] = 4
+    bowl_edge_fraction: Frac = 0.35
+    bowl_max_area_m2: Pos = 0.2
 
 
 class PlanningConfig(Section):
@@ -398,6 +412,10 @@ class SimTerrainConfig(Section):
     # Random placement keeps every footprint this far from the side walls and from each other.
     wall_margin_m: NonNeg = 0.25
     obstacle_gap_m: NonNeg = 0.15
+    # A layout with no lane this wide (between footprints incl. crater rims, and the walls) from
+    # the start zone to the mining zone is drawn again: a field a rover this size cannot cross
+    # without driving over an obstacle measures the draw, not the software. 0 keeps every draw.
+    min_passage_m: Annotated[float, Field(ge=0, le=3.0)] = 1.0
 
     @model_validator(mode="after")
     def _ranges_ordered(self) -> SimTerrainConfig:

@@ -40,8 +40,9 @@ def detected_tolerance_m(truth: Truth) -> float:
 
 
 def scene_config(base: Config | None = None, rocks: int = 0, craters: int = 0) -> Config:
-    """The detection campaign's scenes: the rim-shadow cue is on (see PerceptionConfig)."""
-    cfg = base or Config().with_updates(perception={"rim_shadow_cue": True})
+    """The detection scenes' configuration: ``base`` (default: what ``Config()`` ships, so the
+    campaign measures the daemon's detector) with the terrain's own obstacles replaced."""
+    cfg = base or Config()
     return cfg.with_updates(sim={"terrain": {"rocks": rocks, "craters": craters}})
 
 
@@ -123,6 +124,162 @@ def layout_scene(seed: int, config: Config | None = None) -> Scene:
                   + [Truth("crater", c.x_m, c.y_m, c.diameter_m, c.depth_m) for c in world.craters])
     region = arena_region(cfg.arena.length_m, cfg.arena.width_m, cfg.perception.wall_margin_m)
     return Scene(cfg, _sweep(cfg, world, x, y, yaw, seed), truth, region)
+
+
+# Estimate errors of the daemon's sweep assembly in simulated missions: the AHRS roll and pitch,
+# the tracked heading and position. The gimbal levels the scan plane with the estimated
+# attitude and the sweep is assembled with it, body z taken as 0 (``pose_interpolator``).
+MISSION_TILT_ERROR_RAD = math.radians(0.25)
+MISSION_YAW_ERROR_RAD = math.radians(0.3)
+MISSION_POSITION_ERROR_M = 0.02
+
+
+def gimbal_pitch_schedule(config: Config, offsets_rad: np.ndarray, roll_est_rad: float, pitch_est_rad: float,
+                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(roll, pitch) gimbal angles the servos actually hold at each scan of a daemon sweep.
+
+    :meth:`marted.daemon.Daemon.sweep` sets a new offset every scan period (25 ms), but the
+    gimbal task sends the SASS command to the servos only every ``tasks.gimbal_period_ms``
+    (100 ms), and a servo ignores a change inside its deadband: of the configured offsets only
+    about every fourth is reached, each held for four scans, and the last ones not at all. The
+    sweep then has a quarter of the configured scan lines, 15-20 cm apart on the ground at
+    2.5-4 m instead of 4 cm. Timeline as the daemon runs it: the first offset, 0.3 s to settle,
+    then one offset per scan period from the first scan on; the gimbal task's phase and the
+    scans' phase are random (``rng``). The servo model is the simulator's
+    (:class:`marted.sim.servo_model.ServoModel`: constant slew rate, deadband).
+    """
+    from marted.attitude.sass import solve
+    from marted.sim.servo_model import GimbalServos
+
+    scan_s = 0.025
+    tick_s = config.tasks.gimbal_period_ms / 1000.0
+    settle_s = 0.3
+    servos = GimbalServos(config.gimbal, 0.0)
+    first_scan_s = settle_s + float(rng.uniform(0.0, scan_s))
+    scan_t = first_scan_s + scan_s * np.arange(offsets_rad.size)
+    t = float(rng.uniform(0.0, tick_s))
+    rolls, pitches = np.empty(offsets_rad.size), np.empty(offsets_rad.size)
+    k = 0
+    while k < offsets_rad.size:
+        # Scans up to the next gimbal tick see the servo as the last command left it.
+        while k < offsets_rad.size and scan_t[k] < t:
+            rolls[k], pitches[k] = servos.angles_at(float(scan_t[k]))
+            k += 1
+        step = int(np.floor((t - settle_s) / scan_s)) if t >= settle_s else -1
+        offset = float(offsets_rad[min(max(step, 0), offsets_rad.size - 1)])
+        g_roll, g_pitch = solve(roll_est_rad, pitch_est_rad, 0.0, offset)
+        servos.command(t, g_roll, g_pitch)
+        t += tick_s
+    return rolls, pitches
+
+
+def mission_scene(seed: int, config: Config | None = None) -> Scene:
+    """One sweep as the daemon takes it during a mission (seeded).
+
+    The default generated world (its rocks and craters), the rover settled on the terrain
+    (pitched and rolled as :class:`marted.sim.rover.RoverBody` puts it) at a random pose in the
+    start and obstacle zones (x 0.5-4.5 m, heading toward the mining end +-60 deg, clear of
+    every obstacle), the SASS levelling the scan plane with an attitude estimate off by a few
+    tenths of a degree, the daemon's sweep offsets as the servos reach them
+    (:func:`gimbal_pitch_schedule`: a new command every 100 ms, the deadband), and the scans
+    assembled as :meth:`marted.daemon.Daemon.sweep` does: estimated pose and attitude, the
+    gimbal angles at each scan, body z = 0.
+    """
+    from marted.geometry import sensor_transform
+    from marted.sim.lidar_model import apply_sensor_model, step_angles_rad
+    from marted.sim.rover import RoverBody
+    from marted.sim.world import World
+
+    cfg = config or Config()
+    world = World.generate(cfg, seed)
+    rng = np.random.default_rng(30_000 + seed)
+    rv = cfg.rover
+    half_diag = 0.5 * math.hypot(rv.length_m, rv.width_m)
+    obstacles = [(r.x_m, r.y_m, r.diameter_m / 2) for r in world.rocks] + \
+        [(c.x_m, c.y_m, 0.65 * c.diameter_m) for c in world.craters]
+    for _ in range(1000):
+        x, y = float(rng.uniform(0.5, 4.5)), float(rng.uniform(0.5, cfg.arena.width_m - 0.5))
+        yaw = float(rng.uniform(-math.pi / 3, math.pi / 3))
+        if all(math.hypot(x - ox, y - oy) > r + half_diag for ox, oy, r in obstacles):
+            break
+    else:  # pragma: no cover - the obstacle zone is mostly free
+        raise RuntimeError(f"no free rover pose in world {seed}")
+    body = RoverBody(rv, world, x, y, yaw, 0.0, np.random.default_rng(seed)).state
+    e_roll, e_pitch = (float(v) for v in rng.normal(0.0, MISSION_TILT_ERROR_RAD, 2))
+    e_yaw = float(rng.normal(0.0, MISSION_YAW_ERROR_RAD))
+    e_x, e_y = (float(v) for v in rng.normal(0.0, MISSION_POSITION_ERROR_M, 2))
+    roll_est, pitch_est = body.roll_rad + e_roll, body.pitch_rad + e_pitch
+    g_rolls, g_pitches = gimbal_pitch_schedule(cfg, sweep_pitches(cfg), roll_est, pitch_est, rng)
+
+    a = step_angles_rad()
+    local = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
+    true_R, true_p, est_R, est_p = [], [], [], []
+    for g_roll, g_pitch in zip(g_rolls, g_pitches, strict=True):
+        R, p = sensor_transform(body.x_m, body.y_m, body.z_m, body.roll_rad, body.pitch_rad, body.yaw_rad,
+                                float(g_roll), float(g_pitch), rv.lidar_forward_m, rv.lidar_height_m)
+        Re, pe = sensor_transform(x + e_x, y + e_y, 0.0, roll_est, pitch_est, yaw + e_yaw,
+                                  float(g_roll), float(g_pitch), rv.lidar_forward_m, rv.lidar_height_m)
+        true_R.append(R)
+        true_p.append(p)
+        est_R.append(Re)
+        est_p.append(pe)
+    Rs, ps = np.stack(true_R), np.stack(true_p)
+    dirs = np.einsum("kab,nb->kna", Rs, local).reshape(-1, 3)
+    t_true = world.scene.cast(np.repeat(ps, a.size, axis=0), dirs, cfg.sim.lidar.max_range_m + 1.0)
+    t_true = t_true.reshape(len(true_R), a.size)
+    lidar_rng = np.random.default_rng(10_000 + seed)
+    scans = []
+    for k in range(len(true_R)):
+        ranges, codes = apply_sensor_model(t_true[k], lidar_rng, cfg.sim.lidar)
+        scans.append((est_R[k], est_p[k], ranges, codes))
+    truth = tuple([Truth("rock", r.x_m, r.y_m, r.diameter_m, r.height_m) for r in world.rocks]
+                  + [Truth("crater", c.x_m, c.y_m, c.diameter_m, c.depth_m) for c in world.craters])
+    # The daemon's sweep region (marted.daemon: 0.15 m inside the walls).
+    region = arena_region(cfg.arena.length_m, cfg.arena.width_m, 0.15)
+    return Scene(cfg, Sweep.from_transforms(scans), truth, region)
+
+
+@dataclass(frozen=True)
+class MissionFalse:
+    """False marks of one mission sweep: detections away from every true obstacle and wall,
+    and CONCAVE cells more than the clearance outside every true crater's rim."""
+
+    obstacles: int
+    concave_cells: int
+    largest_concave_blob: int
+
+
+def mission_false(scene: Scene, detection: Detection, grid: OccupancyGrid,
+                  clearance_m: float = 0.15) -> MissionFalse:
+    """Count the false marks of a mission sweep against the world's truth.
+
+    A detection is false when no cell of its footprint lies within ``clearance_m`` of a true
+    obstacle's edge (its radius; a crater's rim reaches 1.3 radii) or of a wall's inner face.
+    """
+    arena = scene.config.arena
+    bad = 0
+    for fp in detection.footprints_xy_m:
+        near = np.zeros(fp.shape[0], dtype=bool)
+        for t in scene.truth:
+            reach = t.size_m / 2 * (1.3 if t.kind == "crater" else 1.0) + clearance_m
+            near |= np.hypot(fp[:, 0] - t.x_m, fp[:, 1] - t.y_m) <= reach
+        near |= (fp[:, 0] <= clearance_m) | (fp[:, 0] >= arena.length_m - clearance_m)
+        near |= (fp[:, 1] <= clearance_m) | (fp[:, 1] >= arena.width_m - clearance_m)
+        bad += not near.any()
+    rows, cols = np.nonzero(grid.cells == Cell.CONCAVE)
+    x = grid.origin_x_m + (cols + 0.5) * grid.resolution_m
+    y = grid.origin_y_m + (rows + 0.5) * grid.resolution_m
+    false = np.ones(x.shape[0], dtype=bool)
+    for t in scene.truth:
+        if t.kind == "crater":
+            false &= np.hypot(x - t.x_m, y - t.y_m) > t.size_m / 2 + clearance_m
+    mask = np.zeros(grid.cells.shape, dtype=bool)
+    mask[rows[false], cols[false]] = True
+    from scipy import ndimage
+
+    lab, n = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
+    largest = int(np.bincount(lab.ravel())[1:].max()) if n else 0
+    return MissionFalse(bad, int(false.sum()), largest)
 
 
 def in_view(scene: Scene, truth: Truth, max_range_m: float = 3.0) -> bool:

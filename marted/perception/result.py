@@ -52,6 +52,10 @@ class Detection:
     # Ground that should have been in view but returned nothing and is not explained as an
     # obstacle (K x 2 cell centres): the grid marks it UNKNOWN.
     unknown_xy_m: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+    # Cells seen as plain ground (K x 2 cell centres): returns at the local ground height, none
+    # above or below it, no beam through it below the ground, not near an obstacle. A map that
+    # fuses sweeps clears earlier marks there (see ``marted.perception.grid.MapFusion``).
+    ground_xy_m: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
 
     @property
     def rocks(self) -> tuple[Obstacle, ...]:
