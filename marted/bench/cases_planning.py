@@ -4,11 +4,16 @@ Each timed call is a whole plan from a grid: inflation of the tiers it needs, th
 the post-processing. Calls cycle through several seeded layouts, so the median and p99 cover
 more than one obstacle field. Goals (issue 6): clear path <= 2 ms median, boxed-in goal with
 all three tiers <= 10 ms worst (compare the p99), both at 50 mm; 25 mm is reported.
+
+The sweep cases time replanning on streams of grids (a rock per sweep, far from or on the
+path, with a fixed or a moving start): from scratch, through the Replanner, and through D*
+Lite (:class:`DStarPlanner`, kept for comparison; the Replanner does not use it).
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -16,9 +21,12 @@ import numpy as np
 from marted.bench import BenchCase
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid, Waypoint
+from marted.planning.astar import STRAIGHT
+from marted.planning.dstar import DStarLite
 from marted.planning.layout import boxed_goal, random_rmc_layout
-from marted.planning.planner import Planner, warm_up
-from marted.planning.replan import Replanner
+from marted.planning.planner import Planner, PlanResult, TierOutcome, assemble, lattice_heading, locate, warm_up
+from marted.planning.replan import Replanner, changed_windows
+from marted.planning.tiers import TierMaps, build_tier_maps
 
 START = Waypoint(0.75, 1.2, 0.0)
 GOAL = (6.0, 2.0)
@@ -120,6 +128,123 @@ def _stream(on_path: bool, incremental: bool) -> Callable[[], Callable[[], objec
     return setup
 
 
+ADVANCE = 4  # lattice states the rover drives between sweeps (about 0.2 m)
+LOOKAHEAD = 30  # the new rock lands this many states ahead on the path (about 1.5 m)
+
+
+def _moving_sweeps() -> list[tuple[OccupancyGrid, Waypoint]]:
+    """The daemon's pattern: the rover drives along its plan, each sweep adds a rock on the path
+    ahead and the goal stays; near the goal (or when boxed in) a new field starts."""
+    planner = Planner(RoverConfig(), PlanningConfig())
+    seed = 1
+    grid = random_rmc_layout(seed, 0.05).grid
+    start = START
+    out: list[tuple[OccupancyGrid, Waypoint]] = [(grid, start)]
+    while len(out) <= SWEEPS:
+        lat = planner.plan(grid, start, GOAL).lattice
+        if len(lat) < ADVANCE + LOOKAHEAD + 20:
+            seed += 1
+            grid, start = random_rmc_layout(seed, 0.05).grid, START
+            out.append((grid, start))
+            continue
+        r, c, h = (int(v) for v in lat[ADVANCE])
+        x, y = grid.centre_of(r, c)
+        moved = Waypoint(x, y, h * math.pi / 4.0)
+        rr, cc = (int(v) for v in lat[ADVANCE + LOOKAHEAD, :2])
+        cells = grid.cells.copy()
+        cells[rr - 2:rr + 2, cc - 2:cc + 2] = Cell.CONVEX
+        new = OccupancyGrid(grid.origin_x_m, grid.origin_y_m, grid.resolution_m, cells, grid.depth_m,
+                            grid.t_s + 1.0)
+        if planner.plan(new, moved, GOAL).ok:
+            grid, start = new, moved
+        else:
+            seed += 1
+            grid, start = random_rmc_layout(seed, 0.05).grid, START
+        out.append((grid, start))
+    return out
+
+
+def _moving(incremental: bool) -> Callable[[], Callable[[], object]]:
+    def setup() -> Callable[[], object]:
+        warm_up()
+        rover, planning = RoverConfig(), PlanningConfig()
+        stream = _moving_sweeps()
+        planner: Planner | Replanner = Replanner(rover, planning) if incremental else Planner(rover, planning)
+        planner.plan(stream[0][0], stream[0][1], GOAL)
+        it = itertools.cycle(stream[1:])
+
+        def call() -> object:
+            grid, start = next(it)
+            return planner.plan(grid, start, GOAL)
+
+        return call
+
+    return setup
+
+
+class DStarPlanner:
+    """Tier 1 through D* Lite, for comparison with the Replanner's A* on the same streams.
+
+    The maps are patched as the Replanner patches them when one window changed (each sweep of
+    these streams adds one rock); more windows mean a new field here, and the maps and the D*
+    Lite state start afresh. Where tier 1 has no path the scratch planner answers.
+    """
+
+    def __init__(self, rover: RoverConfig, planning: PlanningConfig) -> None:
+        self.rover, self.planning = rover, planning
+        self.fallback = Planner(rover, planning)
+        self._grid: OccupancyGrid | None = None
+        self._maps: TierMaps | None = None
+        self.dstar: DStarLite | None = None
+
+    def plan(self, grid: OccupancyGrid, start: Waypoint, goal_xy: tuple[float, float]) -> PlanResult:
+        old_grid, old = self._grid, self._maps
+        windows = changed_windows(old_grid, grid)[1] if old_grid is not None and old is not None else None
+        if old is not None and windows is not None and len(windows) == 0:
+            maps = old
+        elif old is not None and windows is not None and len(windows) == 1:
+            maps = build_tier_maps(grid, 1, self.rover, self.planning, previous=old, windows=windows)
+        else:
+            maps = build_tier_maps(grid, 1, self.rover, self.planning)
+            self.dstar = None  # a new field: start afresh
+        self._grid, self._maps = grid, maps
+        sr, sc = locate(grid, start.x_m, start.y_m, "start")
+        gr, gc = locate(grid, goal_xy[0], goal_xy[1], "goal")
+        turn_cost = round(self.planning.turn_penalty_m / grid.resolution_m * STRAIGHT)
+        if self.dstar is None or not self.dstar.fits(grid.shape, (gr, gc, -1), turn_cost):
+            self.dstar = DStarLite(grid.shape, (gr, gc, -1), turn_cost)
+        cost, processed, states = self.dstar.plan(maps.forward_free.view(np.uint8), maps.turn_free.view(np.uint8),
+                                                  maps.cost_straight, maps.cost_diag,
+                                                  (sr, sc, lattice_heading(start.yaw_rad)[0]))
+        if cost < 0 or not maps.forward_free[sr, sc]:
+            self.dstar = None
+            return self.fallback.plan(grid, start, goal_xy)
+        states.setflags(write=False)
+        return assemble(grid, maps, TierOutcome(1, cost, processed, states, ""), start, goal_xy, None,
+                        processed, [])
+
+
+def _dstar(moving: bool) -> Callable[[], Callable[[], object]]:
+    def setup() -> Callable[[], object]:
+        warm_up()
+        rover, planning = RoverConfig(), PlanningConfig()
+        stream = _moving_sweeps() if moving else [(grid, START) for grid in _sweeps(True)]
+        planner = DStarPlanner(rover, planning)
+        for grid, start in stream[:3]:  # compiles the kernels, then starts the stream afresh
+            planner.plan(grid, start, GOAL)
+        planner = DStarPlanner(rover, planning)
+        planner.plan(stream[0][0], stream[0][1], GOAL)
+        it = itertools.cycle(stream[1:])
+
+        def call() -> object:
+            grid, start = next(it)
+            return planner.plan(grid, start, GOAL)
+
+        return call
+
+    return setup
+
+
 CASES: list[BenchCase] = [
     BenchCase("planning.clear_50mm", "ms", _clear(0.05), repeats=80, goal=2.0,
               note="148 x 76 x 8 states, random RMC layouts, tier 1"),
@@ -136,5 +261,13 @@ CASES: list[BenchCase] = [
     BenchCase("planning.sweep_on_path_scratch_50mm", "ms", _stream(True, False), repeats=SWEEPS - 1,
               note="each sweep adds a rock on the current path; plan from scratch"),
     BenchCase("planning.sweep_on_path_replan_50mm", "ms", _stream(True, True), repeats=SWEEPS - 1,
-              note="the same sweeps through the Replanner (maps patched, search again)"),
+              note="the same sweeps through the Replanner (maps patched, learned heuristic)"),
+    BenchCase("planning.sweep_moving_scratch_50mm", "ms", _moving(False), repeats=SWEEPS - 1,
+              note="rover drives 4 states per sweep, a rock lands 30 states ahead on its path; scratch"),
+    BenchCase("planning.sweep_moving_replan_50mm", "ms", _moving(True), repeats=SWEEPS - 1,
+              note="the same drive through the Replanner (maps patched, learned heuristic)"),
+    BenchCase("planning.sweep_on_path_dstar_50mm", "ms", _dstar(False), repeats=SWEEPS - 1,
+              note="the on-path sweeps through D* Lite, tier 1 (comparison; the Replanner uses A*)"),
+    BenchCase("planning.sweep_moving_dstar_50mm", "ms", _dstar(True), repeats=SWEEPS - 1,
+              note="the moving drive through D* Lite, tier 1 (comparison; the Replanner uses A*)"),
 ]

@@ -26,6 +26,9 @@ the displacement in every cone that contained it before (the bound never drops) 
 changes it by at most one step, and the cost-to-go is an exact shortest-path distance, so the
 heuristic is consistent and the first goal state popped is optimal.
 The thesis used the Chebyshev distance, which is admissible but ignores turns.
+A replanner may pass a :class:`HeuristicMemory`: the heuristic is then the max of the above
+(with the distance bounds of earlier searches to the same goal) and the values learned by
+earlier searches (Adaptive A*); the max of consistent heuristics is consistent.
 
 Ties are broken by the larger cost so far (deeper first), then by the smaller state index, so
 the result is deterministic.
@@ -175,20 +178,47 @@ def _pop(hf: Int64Array, hg: Int64Array, hs: Int64Array, n: int) -> int:
 
 @njit(cache=True, nogil=True)
 def _heuristic(r: int, c: int, h: int, gr: int, gc: int, ge: int, turn_cost: int,
-               table: Int64Array, to_go: Int64Array, floor: int) -> int:
-    d = to_go[r, c]
-    if d < 0:
-        # Not settled by the cost-to-go search: its cost is at least the last settled value
-        # (Dijkstra order) and at least the octile distance.
-        ar = abs(gr - r)
-        ac = abs(gc - c)
-        d = max(floor, STRAIGHT * max(ar, ac) + (DIAGONAL - STRAIGHT) * min(ar, ac))
+               table: Int64Array, dist_lb: Int64Array, learned: Int64Array, s: int) -> int:
     cls = displacement_class(gc - c, gr - r)
-    return int(d + turn_cost * table[h, cls, ge])
+    base = dist_lb[r, c] + turn_cost * table[h, cls, ge]
+    # The max of two consistent heuristics is consistent (Adaptive A*: ``learned`` holds
+    # g(goal) - g(s) from earlier searches to this goal, 0 where nothing was learned).
+    return int(max(base, learned[s]))
 
 
 @njit(cache=True, nogil=True)
-def _hpush(heap: Int64Array, n: int, key: int) -> int:
+def absorb_cost_to_go(dist_lb: Int64Array, to_go: Int64Array, floor: int, gr: int, gc: int) -> None:
+    """``dist_lb = max(dist_lb, bound)`` with ``bound`` the distance lower bound that
+    :func:`cost_to_go` gives every cell: exact where settled, else the last settled cost (Dijkstra
+    order) or the octile distance, whichever is larger. Each bound is consistent, and so is the
+    max of several (computed on these or on cheaper maps)."""
+    rows, cols = to_go.shape
+    for r in range(rows):
+        ar = abs(gr - r)
+        for c in range(cols):
+            d = to_go[r, c]
+            if d < 0:
+                ac = abs(gc - c)
+                d = max(floor, STRAIGHT * max(ar, ac) + (DIAGONAL - STRAIGHT) * min(ar, ac))
+            if d > dist_lb[r, c]:
+                dist_lb[r, c] = d
+
+
+@njit(cache=True, nogil=True)
+def learn(learned: Int64Array, order: Int64Array, expansions: int, g: Int64Array, cost: int) -> None:
+    """Adaptive A* update after a search that reached the goal at ``cost``: every expanded state
+    s gets h(s) = cost - g(s) (its g is final, and cost <= g(s) + h*(s), so this never exceeds the
+    true cost-to-goal; the updated heuristic stays consistent, Koenig and Likhachev 2005)."""
+    for k in range(expansions):
+        s = order[k]
+        v = cost - g[s]
+        if v > learned[s]:
+            learned[s] = v
+
+
+@njit(cache=True, nogil=True)
+def cell_heap_push(heap: Int64Array, n: int, key: int) -> int:
+    """Push ``key`` onto the min-heap ``heap[:n]`` (room for it assumed); returns the new size."""
     heap[n] = key
     i = n
     while i > 0:
@@ -202,7 +232,8 @@ def _hpush(heap: Int64Array, n: int, key: int) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _hpop(heap: Int64Array, n: int) -> tuple[int, int]:
+def cell_heap_pop(heap: Int64Array, n: int) -> tuple[int, int]:
+    """(smallest key, new size) of the min-heap ``heap[:n]``."""
     top = heap[0]
     n -= 1
     heap[0] = heap[n]
@@ -244,11 +275,11 @@ def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64
     tent = np.full((rows, cols), UNREACHABLE, dtype=np.int64)
     heap = np.empty(1024, dtype=np.int64)
     tent[gr, gc] = 0
-    n = _hpush(heap, 0, gr * cols + gc)  # key = cost << shift | cell
+    n = cell_heap_push(heap, 0, gr * cols + gc)  # key = cost << shift | cell
     floor = 0
     settled = 0
     while n > 0:
-        key, n = _hpop(heap, n)
+        key, n = cell_heap_pop(heap, n)
         cell = key & mask
         d = key >> shift
         r = cell // cols
@@ -276,7 +307,7 @@ def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64
                 nd = d + cost_straight[r, c]
             if nd < tent[ar, ac]:
                 tent[ar, ac] = nd
-                n = _hpush(heap, n, (nd << shift) | (ar * cols + ac))
+                n = cell_heap_push(heap, n, (nd << shift) | (ar * cols + ac))
     return dist, floor, True
 
 
@@ -291,17 +322,20 @@ def _grow(a: Int64Array) -> Int64Array:
 def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Array,
            cost_diag: Int64Array, turn_cost: int, sr: int, sc: int, sh: int,
            gr: int, gc: int, gh: int, table: Int64Array, g: Int64Array, parent: Int64Array,
-           seen: Int32Array, closed: Int32Array, stamp: int, to_go: Int64Array, floor: int,
-           complete: bool, max_expansions: int) -> tuple[int, int, Int64Array]:
+           seen: Int32Array, closed: Int32Array, stamp: int, to_go: Int64Array,
+           complete: bool, dist_lb: Int64Array, learned: Int64Array, order: Int64Array,
+           max_expansions: int) -> tuple[int, int, Int64Array]:
     """A* from (sr, sc, sh) to the goal cell (gr, gc) at heading gh (-1: any).
 
     ``g``, ``parent``, ``seen`` and ``closed`` are workspace arrays of one entry a state, reused
     between searches: an entry counts only where ``seen`` (``closed``) equals ``stamp``, so
-    nothing is cleared per search. ``to_go, floor, complete`` come from :func:`cost_to_go` for
-    this goal and start (the distance part of the heuristic; when complete, cells that cannot
-    reach the goal are never entered). It stops with cost CAPPED after ``max_expansions``
-    (-1: no limit). Returns (cost,
-    expansions, states) with states the path's
+    nothing is cleared per search. ``to_go, complete`` come from :func:`cost_to_go` for this
+    goal and start (when complete, cells that cannot reach the goal are never entered).
+    The heuristic is ``max(dist_lb[cell] + turn bound, learned[state])``: ``dist_lb`` a
+    consistent per-cell distance bound (see :func:`absorb_cost_to_go`), ``learned`` a
+    consistent per-state bound from earlier searches (zeros: none). Expanded states are written
+    to ``order`` in expansion order (for :func:`learn`). It stops with cost CAPPED after
+    ``max_expansions`` (-1: no limit). Returns (cost, expansions, states) with states the path's
     state indices from start to goal (``((row * cols) + col) * 8 + h``); cost -1 and no states
     when no path exists.
     """
@@ -315,7 +349,8 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
     g[s0] = 0
     parent[s0] = -1
     seen[s0] = stamp
-    n = _push(hf, hg, hs, 0, _heuristic(sr, sc, sh, gr, gc, ge, turn_cost, table, to_go, floor), 0, s0)
+    n = _push(hf, hg, hs, 0, _heuristic(sr, sc, sh, gr, gc, ge, turn_cost, table, dist_lb, learned, s0),
+              0, s0)
     expansions = 0
     found = -1
     while n > 0:
@@ -327,6 +362,7 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
         if expansions == max_expansions:
             return CAPPED, expansions, np.empty(0, dtype=np.int64)
         closed[s] = stamp
+        order[expansions] = s
         expansions += 1
         h = s % 8
         cell = s // 8
@@ -356,7 +392,7 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
                     g[t] = ng
                     seen[t] = stamp
                     parent[t] = s
-                    ht = _heuristic(nr, nc, h, gr, gc, ge, turn_cost, table, to_go, floor)
+                    ht = _heuristic(nr, nc, h, gr, gc, ge, turn_cost, table, dist_lb, learned, t)
                     n = _push(hf, hg, hs, n, ng + ht, ng, t)
         # Turns in place, +-45 deg.
         if turn_free[r, c]:
@@ -368,7 +404,7 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
                     g[t] = ng
                     seen[t] = stamp
                     parent[t] = s
-                    ht = _heuristic(r, c, nh, gr, gc, ge, turn_cost, table, to_go, floor)
+                    ht = _heuristic(r, c, nh, gr, gc, ge, turn_cost, table, dist_lb, learned, t)
                     n = _push(hf, hg, hs, n, ng + ht, ng, t)
     if found < 0:
         return -1, expansions, np.empty(0, dtype=np.int64)
@@ -396,6 +432,8 @@ class SearchWorkspace:
         self.parent = np.empty(0, dtype=np.int64)
         self.seen = np.empty(0, dtype=np.int32)
         self.closed = np.empty(0, dtype=np.int32)
+        self.order = np.empty(0, dtype=np.int64)
+        self.no_learning = np.zeros(0, dtype=np.int64)  # all zeros: a search that learned nothing
 
     def next_stamp(self, n_states: int) -> int:
         """A fresh stamp for a search over ``n_states`` states (arrays resized when needed)."""
@@ -404,16 +442,40 @@ class SearchWorkspace:
             self.parent = np.empty(n_states, dtype=np.int64)
             self.seen = np.zeros(n_states, dtype=np.int32)
             self.closed = np.zeros(n_states, dtype=np.int32)
+            self.order = np.empty(n_states, dtype=np.int64)
+            self.no_learning = np.zeros(n_states, dtype=np.int64)
             self._n = n_states
             self._stamp = 0
         self._stamp += 1
         return self._stamp
 
 
+class HeuristicMemory:
+    """What earlier searches to one goal over one set of maps taught (Adaptive A*).
+
+    ``learned[state]`` is g(goal) - g(state) from the searches that expanded the state, and
+    ``dist_lb[cell]`` the max of every cost-to-go bound computed (see
+    :func:`absorb_cost_to_go`). Both stay admissible and consistent while cells only get blocked
+    or dearer: the owner must drop the memory when any cell of the maps gets freer or cheaper,
+    or the goal state changes. The start may move freely (every value is a bound to the goal).
+    """
+
+    def __init__(self, shape: tuple[int, int], goal: tuple[int, int, int]) -> None:
+        self.shape = shape
+        self.goal = goal
+        self.learned = np.zeros(shape[0] * shape[1] * 8, dtype=np.int64)
+        self.dist_lb = np.zeros(shape, dtype=np.int64)
+        self.searches = 0  # searches that taught this memory
+
+    def fits(self, shape: tuple[int, int], goal: tuple[int, int, int]) -> bool:
+        return self.shape == shape and self.goal == goal
+
+
 def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array,
                 cost_straight: Int64Array, cost_diag: Int64Array, turn_cost: int,
                 start: tuple[int, int, int], goal: tuple[int, int, int],
-                quick_expansions: int = QUICK_EXPANSIONS) -> tuple[int, int, Int64Array, bool]:
+                quick_expansions: int = QUICK_EXPANSIONS,
+                memory: HeuristicMemory | None = None) -> tuple[int, int, Int64Array, bool]:
     """:func:`search` with a workspace: start (row, col, h), goal (row, col, h or -1).
 
     The cost-to-go first runs from the goal on a small budget of cells: enough to find a
@@ -422,39 +484,59 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
     requests within ``quick_expansions``; only when it runs out is the full cost-to-go
     computed (it also tells a large enclosure apart) and the search run again without limit.
     Every partial cost-to-go is a consistent heuristic, so the optimum is the same either way.
+    With ``memory`` (for this goal, on maps that only got more blocked or dearer since it was
+    taught) the heuristic also uses what earlier searches learned, and this search teaches it.
     Returns (cost or -1, expansions over both attempts, states, enclosed): ``enclosed`` when
     no cell route at all joins start and goal.
     """
     rows, cols = fwd_free.shape
     sr, sc = start[0], start[1]
-    dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, goal[0], goal[1], sr, sc,
+    gr, gc = goal[0], goal[1]
+    if memory is not None and not memory.fits((rows, cols), goal):
+        raise ValueError(f"heuristic memory is for goal {memory.goal} on {memory.shape}, "
+                         f"not goal {goal} on {(rows, cols)}")
+    dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc,
                                        max(1024, rows * cols // 16))
     if complete and dist[sr, sc] < 0:
         return -1, 0, np.empty(0, dtype=np.int64), True
     exact = complete or dist[sr, sc] >= 0
     stamp = ws.next_stamp(rows * cols * 8)
+    if memory is None:
+        dist_lb = np.zeros((rows, cols), dtype=np.int64)
+        learned = ws.no_learning
+    else:
+        dist_lb = memory.dist_lb
+        learned = memory.learned
+    absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
     cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
-                                 sr, sc, start[2], goal[0], goal[1], goal[2],
+                                 sr, sc, start[2], gr, gc, goal[2],
                                  TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
-                                 dist, floor, complete, -1 if exact else quick_expansions)
-    if cost != CAPPED:
-        return int(cost), int(spent), states, False
-    dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, goal[0], goal[1], sr, sc)
-    if dist[sr, sc] < 0:
-        return -1, int(spent), np.empty(0, dtype=np.int64), True
-    stamp = ws.next_stamp(rows * cols * 8)
-    cost, expansions, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
-                                      sr, sc, start[2], goal[0], goal[1], goal[2],
-                                      TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
-                                      dist, floor, complete, -1)
-    return int(cost), int(spent) + int(expansions), states, False
+                                 dist, complete, dist_lb, learned, ws.order,
+                                 -1 if exact else quick_expansions)
+    total = int(spent)
+    if cost == CAPPED:
+        dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
+        if dist[sr, sc] < 0:
+            return -1, total, np.empty(0, dtype=np.int64), True
+        absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+        stamp = ws.next_stamp(rows * cols * 8)
+        cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
+                                     sr, sc, start[2], gr, gc, goal[2],
+                                     TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
+                                     dist, complete, dist_lb, learned, ws.order, -1)
+        total += int(spent)
+    if memory is not None and cost >= 0:
+        learn(memory.learned, ws.order, int(spent), ws.g, int(cost))
+        memory.searches += 1
+    return int(cost), total, states, False
 
 
 def run_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array,
                cost_straight: Int64Array, cost_diag: Int64Array, turn_cost: int,
                start: tuple[int, int, int], goal: tuple[int, int, int],
-               quick_expansions: int = QUICK_EXPANSIONS) -> tuple[int, int, Int64Array]:
+               quick_expansions: int = QUICK_EXPANSIONS,
+               memory: HeuristicMemory | None = None) -> tuple[int, int, Int64Array]:
     """(cost or -1, expansions, states) of :func:`plan_search`."""
     cost, expansions, states, _ = plan_search(ws, fwd_free, turn_free, cost_straight, cost_diag,
-                                              turn_cost, start, goal, quick_expansions)
+                                              turn_cost, start, goal, quick_expansions, memory)
     return cost, expansions, states

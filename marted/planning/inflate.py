@@ -15,6 +15,7 @@ replanner uses after a sweep changes part of the grid.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -45,6 +46,15 @@ def kernel_spans(radius_m: float, resolution_m: float) -> Int64Array:
     # Each row of the disc is one contiguous, symmetric run of columns.
     half = inside[rows].sum(axis=1) // 2
     return np.stack([d[rows], -half, half], axis=1).astype(np.int64)
+
+
+@functools.lru_cache(maxsize=64)
+def cached_spans(radius_m: float, resolution_m: float) -> Int64Array:
+    """:func:`kernel_spans`, computed once per (radius, resolution) and read-only: every
+    replan patches the maps with the same few kernels."""
+    spans = kernel_spans(radius_m, resolution_m)
+    spans.setflags(write=False)
+    return spans
 
 
 def kernel_reach(spans: Int64Array) -> int:
@@ -106,7 +116,7 @@ def inflate(obstacle: BoolArray, radius_m: float, resolution_m: float, border_bl
     if obstacle.ndim != 2:
         raise ValueError(f"obstacle mask must be 2-D, got shape {obstacle.shape}")
     if spans is None:
-        spans = kernel_spans(radius_m, resolution_m)
+        spans = cached_spans(radius_m, resolution_m)
     rows, cols = obstacle.shape
     if out is None:
         out = np.zeros((rows, cols), dtype=np.bool_)

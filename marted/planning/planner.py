@@ -29,6 +29,7 @@ from marted.messages import Cell, OccupancyGrid, Waypoint
 from marted.planning.astar import (
     ANY_HEADING,
     STRAIGHT,
+    HeuristicMemory,
     SearchWorkspace,
     displacement_class,
     plan_search,
@@ -94,7 +95,7 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def _lattice_heading(yaw_rad: float) -> tuple[int, float]:
+def lattice_heading(yaw_rad: float) -> tuple[int, float]:
     """Nearest lattice heading and the snap error in radians."""
     h = round(yaw_rad / _STEP_RAD)
     return h % 8, abs(_wrap(yaw_rad - h * _STEP_RAD))
@@ -132,8 +133,13 @@ def locate(grid: OccupancyGrid, x_m: float, y_m: float, what: str) -> tuple[int,
 
 def search_tier(maps: TierMaps, start_rc: tuple[int, int], start_yaw_rad: float,
                 goal_rc: tuple[int, int], goal_yaw_rad: float | None, planning: PlanningConfig,
-                resolution_m: float, workspace: SearchWorkspace) -> TierOutcome:
-    """Run the modified A* on one tier's maps."""
+                resolution_m: float, workspace: SearchWorkspace,
+                memories: dict[int, HeuristicMemory] | None = None) -> TierOutcome:
+    """Run the modified A* on one tier's maps.
+
+    With ``memories`` the search uses and teaches ``memories[tier]`` (replaced by a new one
+    when it was for another goal); the caller drops entries whose maps got freer or cheaper.
+    """
     tier = maps.tier
     tol = math.radians(planning.align_tolerance_deg)
     sr, sc = start_rc
@@ -142,21 +148,27 @@ def search_tier(maps: TierMaps, start_rc: tuple[int, int], start_yaw_rad: float,
         return TierOutcome(tier, -1, 0, _NO_STATES, f"tier {tier}: start inside the inflated obstacles")
     if not maps.forward_free[gr, gc]:
         return TierOutcome(tier, -1, 0, _NO_STATES, f"tier {tier}: goal inside the inflated obstacles")
-    sh, s_err = _lattice_heading(start_yaw_rad)
+    sh, s_err = lattice_heading(start_yaw_rad)
     if not maps.turn_free[sr, sc] and s_err > tol:
         return TierOutcome(tier, -1, 0, _NO_STATES, f"tier {tier}: start outside the Turn Grid and its yaw "
                            f"{math.degrees(s_err):.1f} deg off the nearest 45 deg heading")
     gh = ANY_HEADING
     if goal_yaw_rad is not None:
-        gh, g_err = _lattice_heading(goal_yaw_rad)
+        gh, g_err = lattice_heading(goal_yaw_rad)
         if not maps.turn_free[gr, gc] and g_err > tol:
             return TierOutcome(tier, -1, 0, _NO_STATES, f"tier {tier}: goal outside the Turn Grid and its yaw "
                                f"{math.degrees(g_err):.1f} deg off the nearest 45 deg heading")
     fwd = maps.forward_free.view(np.uint8)
     turn_cost = round(planning.turn_penalty_m / resolution_m * STRAIGHT)
+    memory = None
+    if memories is not None:
+        shape = (fwd.shape[0], fwd.shape[1])
+        memory = memories.get(tier)
+        if memory is None or not memory.fits(shape, (gr, gc, gh)):
+            memory = memories[tier] = HeuristicMemory(shape, (gr, gc, gh))
     cost, expansions, states, enclosed = plan_search(workspace, fwd, maps.turn_free.view(np.uint8),
                                                      maps.cost_straight, maps.cost_diag, turn_cost,
-                                                     (sr, sc, sh), (gr, gc, gh))
+                                                     (sr, sc, sh), (gr, gc, gh), memory=memory)
     if enclosed:
         return TierOutcome(tier, -1, expansions, _NO_STATES,
                            f"tier {tier}: goal enclosed, no Forward-free route reaches it")
@@ -177,7 +189,7 @@ def assemble(grid: OccupancyGrid, maps: TierMaps, outcome: TierOutcome, start: W
     sr, sc = points[0]
     gr, gc = points[-1]
     sh = int(states[0]) % 8
-    gh = None if goal_yaw_rad is None else _lattice_heading(goal_yaw_rad)[0]
+    gh = None if goal_yaw_rad is None else lattice_heading(goal_yaw_rad)[0]
     fwd = maps.forward_free.view(np.uint8)
     kept = shortcut(points, fwd, bool(maps.turn_free[sr, sc]), sh, gh, bool(maps.turn_free[gr, gc]))
     xy = [(start.x_m, start.y_m)] + [grid.centre_of(r, c) for r, c in kept[1:-1]] + [goal_xy]
@@ -209,11 +221,13 @@ def plan_over_tiers(grid: OccupancyGrid, maps_of: Callable[[int], TierMaps], sta
                     goal_xy: tuple[float, float], goal_yaw_rad: float | None,
                     planning: PlanningConfig, workspace: SearchWorkspace,
                     known_failures: dict[int, TierOutcome] | None = None,
-                    failures: dict[int, TierOutcome] | None = None) -> PlanResult:
+                    failures: dict[int, TierOutcome] | None = None,
+                    memories: dict[int, HeuristicMemory] | None = None) -> PlanResult:
     """Tier 1, then 2, then 3 until one finds a path; ``maps_of(tier)`` supplies the maps.
 
     ``known_failures`` holds tiers already known to fail for this request (their search is
-    skipped); the tiers that failed in this call are written to ``failures``.
+    skipped); the tiers that failed in this call are written to ``failures``. ``memories``
+    holds each tier's heuristic memory (see :func:`search_tier`).
     """
     check_grid(grid)
     if not math.isfinite(start.yaw_rad):
@@ -231,7 +245,7 @@ def plan_over_tiers(grid: OccupancyGrid, maps_of: Callable[[int], TierMaps], sta
             outcome = TierOutcome(tier, -1, 0, _NO_STATES, known.reason)
         else:
             outcome = search_tier(maps, start_rc, start.yaw_rad, goal_rc, goal_yaw_rad, planning,
-                                  grid.resolution_m, workspace)
+                                  grid.resolution_m, workspace, memories)
         expansions += outcome.expansions
         if outcome.cost < 0 and failures is not None:
             failures[tier] = outcome
@@ -293,6 +307,17 @@ def warm_up() -> None:
     planner.plan(grid, Waypoint(0.2, 0.3, 0.0), (0.7, 0.3), 0.0)
     for tier in TIERS:
         planner.tier_maps(grid, tier)
+    # The replanner's kernels: change detection, relaxation check, learned heuristic.
+    from marted.planning.replan import Replanner
+
+    replanner = Replanner(rover, PlanningConfig())
+    replanner.plan(grid, Waypoint(0.2, 0.3, 0.0), (0.7, 0.3), 0.0)
+    moved = cells.copy()
+    moved[3, 9] = Cell.CONVEX
+    replanner.plan(OccupancyGrid(0.0, 0.0, 0.05, moved, depth), Waypoint(0.25, 0.3, 0.0), (0.7, 0.3), 0.0)
+    seen = moved.copy()
+    seen[2, 2] = Cell.FREE  # an unknown cell seen free: the patch rewrites costs
+    replanner.plan(OccupancyGrid(0.0, 0.0, 0.05, seen, depth), Waypoint(0.25, 0.3, 0.0), (0.7, 0.3), 0.0)
     # Kernels the small plan may not reach (smoothing of a path with several turns).
     free = np.ones((4, 4), dtype=np.uint8)
     line_free(free, 0, 0, 3, 2)

@@ -3,16 +3,39 @@
 A :class:`Replanner` keeps each tier's inflated maps (with the grid they belong to) and the
 last answer. On a new grid of the same geometry it
 
-1. re-inflates only the 16 x 16 cell tiles that changed, grown by the inflation reach, and only
-   for the tiers the plan needs (the result equals a full inflation, since the disc is local);
+1. patches only the windows around the changed cells (tight boxes per 16 x 16 tile, merged when
+   close), and only for the tiers the plan needs: cell masks in the windows, inflation and costs
+   in the windows grown by the inflation reach, the shallow zone only when a tier has shallow
+   cells (:func:`~marted.planning.tiers.build_tier_maps`; the result equals a rebuild bit for
+   bit). When the grown windows would cover ``REBUILD_SHARE`` of the grid (a new field) the
+   maps are rebuilt instead;
 2. reuses the last answer without searching when the change cannot have altered it: the start
    and goal are the same, no tier up to the one that answered gained free cells or cheaper
    cells (so failed tiers still fail and no path got cheaper), and every state and move of the
    old lattice path is still allowed at the same cost (so its cost, the old optimum, is still
    reachable and still a lower bound); the smoothing is redone on the new maps. Otherwise it
    searches again on the patched maps, skipping the tiers that failed last time and whose
-   maps gained no free or cheaper cells (they must fail again). The A* itself starts from
-   scratch: when a new rock blocks the path, that search is no faster than a fresh one.
+   maps gained no free or cheaper cells (they must fail again).
+3. searches with each tier's :class:`~marted.planning.astar.HeuristicMemory` (Adaptive A*,
+   Koenig and Likhachev 2005): after a search to goal G every expanded state s learns
+   h(s) = g(G) - g(s), and the per-cell cost-to-go bounds are kept as a running max. Both stay
+   consistent while cells only get blocked or dearer, and do not depend on the start, which
+   suits the daemon's pattern (start moving along the old path, goal fixed). A tier's memory is
+   dropped when its maps gain any free or cheaper cell (a cheaper move could make a learned
+   value overestimate) or when the goal state changes.
+
+Why this option: it keeps the A* (optimality, tie-breaking, tiers) unchanged and costs two
+arrays per tier. D* Lite over the same lattice (:mod:`marted.planning.dstar`, exact, kept with
+its bench cases for comparison) was measured on the same streams and is 4-5x slower than this
+(see that module). This option's limit, measured on the bench streams: with the 2 m turn
+penalty a rock on the path forces extra turns the turn bound cannot foresee, so every state
+within that slack of the old route is expanded again whatever heuristic is reused (learned
+values near the start equal the old, now too low, costs; in the median replan of the moving
+stream about 90 % of the expansions have f below the new optimum, so stopping early on the
+intact rest of the old path saves little); the learned values save expansions mainly behind
+the rock and when the start only moved (see tests/unit/planning/test_replan_adaptive.py). A
+replan with a rock on the path therefore costs about what a fresh plan does, less the map
+rebuild.
 
 Either way the answer has the cost and tier a fresh plan on the new grid has.
 """
@@ -23,14 +46,25 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 
 from marted.config import PlanningConfig, RoverConfig
-from marted.messages import OccupancyGrid, Waypoint
-from marted.planning.astar import STRAIGHT, SearchWorkspace
+from marted.messages import Cell, OccupancyGrid, Waypoint
+from marted.planning.astar import STRAIGHT, HeuristicMemory, SearchWorkspace
+from marted.planning.inflate import cached_spans, kernel_reach
 from marted.planning.planner import PlanResult, TierOutcome, assemble, check_grid, plan_over_tiers
 from marted.planning.tiers import TierMaps, build_tier_maps
 
 TILE = 16
+_CONCAVE = int(Cell.CONCAVE)
+UInt8Array = npt.NDArray[np.uint8]
+Int64Array = npt.NDArray[np.int64]
+FloatArray = npt.NDArray[np.float64]
+# Changed boxes closer than this (cells) are patched as one window.
+MERGE_GAP = 8
+# Windows (grown by the inflation reach) covering this share of the grid are rebuilt instead
+# (measured: a patch costs about twice a rebuild per cell, as the grown windows overlap).
+REBUILD_SHARE = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,30 +83,100 @@ class ReplanStats:
     rebuilt: bool  # maps built from scratch (first grid or new geometry)
     reused: bool  # the previous answer was returned without a search
     skipped_tiers: int = 0  # tiers not searched because they were known to fail still
+    learned_tiers: int = 0  # tiers searched with a heuristic learned by earlier searches
+    patched_tiers: int = 0  # tiers whose maps were patched in windows rather than rebuilt
+
+
+@njit(cache=True, nogil=True)
+def _tile_boxes(old_cells: UInt8Array, new_cells: UInt8Array, old_depth: FloatArray,
+                new_depth: FloatArray, use_depth: bool, tile: int) -> tuple[int, Int64Array]:
+    """(changed cells, per-tile tight boxes [tile_row, tile_col] -> (r0, r1, c0, c1), r0 = -1
+    for an unchanged tile) in one pass. A cell changed when its class did or, for a concave
+    cell, its depth (the only cells whose depth the tiers read); NaN equals NaN."""
+    rows, cols = old_cells.shape
+    tr = (rows + tile - 1) // tile
+    tc = (cols + tile - 1) // tile
+    boxes = np.full((tr, tc, 4), -1, dtype=np.int64)
+    count = 0
+    for r in range(rows):
+        for c in range(cols):
+            changed = old_cells[r, c] != new_cells[r, c]
+            # Depth is read for concave cells only (tier 3 crosses the shallow ones).
+            if not changed and use_depth and new_cells[r, c] == _CONCAVE:
+                a = old_depth[r, c]
+                b = new_depth[r, c]
+                changed = not (a == b or (np.isnan(a) and np.isnan(b)))
+            if not changed:
+                continue
+            count += 1
+            box = boxes[r // tile, c // tile]
+            if box[0] < 0:
+                box[0], box[1], box[2], box[3] = r, r + 1, c, c + 1
+            else:
+                box[1] = max(box[1], r + 1)
+                box[2] = min(box[2], c)
+                box[3] = max(box[3], c + 1)
+    return count, boxes
 
 
 def changed_windows(old: OccupancyGrid, new: OccupancyGrid) -> tuple[int, list[tuple[int, int, int, int]]]:
-    """(number of changed cells, tile windows (r0, r1, c0, c1) holding them)."""
-    diff = old.cells != new.cells
-    if old.depth_m is not None or new.depth_m is not None:
-        a = old.depth_m if old.depth_m is not None else np.full(old.cells.shape, np.nan)
-        b = new.depth_m if new.depth_m is not None else np.full(new.cells.shape, np.nan)
-        diff |= ~((a == b) | (np.isnan(a) & np.isnan(b)))
-    rows, cols = diff.shape
-    tr = -(-rows // TILE)
-    tc = -(-cols // TILE)
-    padded = np.zeros((tr * TILE, tc * TILE), dtype=np.bool_)
-    padded[:rows, :cols] = diff
-    tiles = padded.reshape(tr, TILE, tc, TILE).any(axis=(1, 3))
-    windows = [(int(i) * TILE, min(rows, (int(i) + 1) * TILE), int(j) * TILE, min(cols, (int(j) + 1) * TILE))
-               for i, j in zip(*np.nonzero(tiles), strict=True)]
-    return int(diff.sum()), windows
+    """(number of changed cells, windows (r0, r1, c0, c1) holding them).
+
+    The changed cells are found per 16 x 16 tile; each window is the tight box of a tile's
+    changed cells, and boxes closer than ``MERGE_GAP`` cells are merged: the maps patch each
+    window grown by the inflation reach, so a rock straddling tiles is re-inflated once and a
+    small rock costs a small window rather than whole tiles.
+    """
+    use_depth = old.depth_m is not None or new.depth_m is not None
+    # A missing depth layer reads as all unknown (allocated only then).
+    nan: FloatArray = (np.full(old.cells.shape, np.nan) if use_depth and (old.depth_m is None or new.depth_m is None)
+                       else np.zeros((1, 1)))
+    old_depth = old.depth_m if old.depth_m is not None else nan
+    new_depth = new.depth_m if new.depth_m is not None else nan
+    count, tiles = _tile_boxes(old.cells, new.cells, np.asarray(old_depth, dtype=np.float64),
+                               np.asarray(new_depth, dtype=np.float64), use_depth, TILE)
+    flat = tiles.reshape(-1, 4)
+    boxes: list[list[int]] = flat[flat[:, 0] >= 0].tolist()
+    merged = len(boxes) > 1
+    while merged:
+        merged = False
+        for a_i in range(len(boxes)):
+            for b_i in range(a_i + 1, len(boxes)):
+                p, q = boxes[a_i], boxes[b_i]
+                if (p[0] - MERGE_GAP < q[1] and q[0] - MERGE_GAP < p[1]
+                        and p[2] - MERGE_GAP < q[3] and q[2] - MERGE_GAP < p[3]):
+                    boxes[a_i] = [min(p[0], q[0]), max(p[1], q[1]), min(p[2], q[2]), max(p[3], q[3])]
+                    del boxes[b_i]
+                    merged = True
+                    break
+            if merged:
+                break
+    return count, [(r0, r1, c0, c1) for r0, r1, c0, c1 in boxes]
 
 
-def _relaxed(old: TierMaps, new: TierMaps) -> bool:
-    """Whether any cell became free or cheaper (a path could have become cheaper)."""
-    return bool((new.forward_free & ~old.forward_free).any() or (new.turn_free & ~old.turn_free).any()
-                or (new.cost_straight < old.cost_straight).any() or (new.cost_diag < old.cost_diag).any())
+@njit(cache=True, nogil=True)
+def _any_relaxed(old_fwd: UInt8Array, new_fwd: UInt8Array, old_turn: UInt8Array, new_turn: UInt8Array,
+                 old_cs: Int64Array, new_cs: Int64Array, old_cd: Int64Array, new_cd: Int64Array,
+                 r0: int, r1: int, c0: int, c1: int) -> bool:
+    for r in range(max(0, r0), min(old_fwd.shape[0], r1)):
+        for c in range(max(0, c0), min(old_fwd.shape[1], c1)):
+            if ((new_fwd[r, c] and not old_fwd[r, c]) or (new_turn[r, c] and not old_turn[r, c])
+                    or new_cs[r, c] < old_cs[r, c] or new_cd[r, c] < old_cd[r, c]):
+                return True
+    return False
+
+
+def _relaxed(old: TierMaps, new: TierMaps, windows: list[tuple[int, int, int, int]] | None = None,
+             reach: int = 0) -> bool:
+    """Whether any cell became free or cheaper (a path could have become cheaper); with
+    ``windows`` only those grown by ``reach`` are looked at (the maps differ nowhere else)."""
+    rows, cols = old.forward_free.shape
+    boxes = [(0, rows, 0, cols)] if windows is None else [
+        (r0 - reach, r1 + reach, c0 - reach, c1 + reach) for r0, r1, c0, c1 in windows]
+    arrays = (old.forward_free.view(np.uint8), new.forward_free.view(np.uint8),
+              old.turn_free.view(np.uint8), new.turn_free.view(np.uint8),
+              old.cost_straight, new.cost_straight, old.cost_diag, new.cost_diag)
+    return any(bool(_any_relaxed(*arrays, *box)) for box in boxes)
 
 
 def _path_intact(old: TierMaps, new: TierMaps, lattice: npt.NDArray[np.int64]) -> bool:
@@ -111,6 +215,8 @@ class Replanner:
         self._failures: dict[int, TierOutcome] = {}
         self.stats = ReplanStats(0, 0, True, False)
         self.workspace = SearchWorkspace()
+        # Each tier's heuristic memory; dropped when that tier's maps get freer or cheaper.
+        self._memories: dict[int, HeuristicMemory] = {}
 
     @staticmethod
     def _same_geometry(a: OccupancyGrid, b: OccupancyGrid) -> bool:
@@ -124,34 +230,56 @@ class Replanner:
         cached = {t: v for t, v in self._maps.items() if self._same_geometry(v[0], grid)}
         rebuilt = not cached
         updated: dict[int, TierMaps] = {}
-        counts = {"changed": 0 if cached else int(grid.cells.size), "windows": 0}
+        relaxed: dict[int, bool] = {}  # tier -> some cell got freer or cheaper since its cached maps
+        if rebuilt:
+            self._memories = {}
+        counts = {"changed": 0 if cached else int(grid.cells.size), "windows": 0, "patched": 0}
+        diffs: dict[int, tuple[int, list[tuple[int, int, int, int]]]] = {}
 
         def maps_of(tier: int) -> TierMaps:
             if tier not in updated:
                 if tier in cached:
                     old_grid, old = cached[tier]
-                    changed, windows = changed_windows(old_grid, grid)
+                    if id(old_grid) not in diffs:  # tiers cached from one grid share its diff
+                        diffs[id(old_grid)] = changed_windows(old_grid, grid)
+                    changed, windows = diffs[id(old_grid)]
                     counts["changed"] = max(counts["changed"], changed)
                     counts["windows"] = max(counts["windows"], len(windows))
                     if not windows:
                         updated[tier] = old
-                    elif len(windows) * (3 * TILE) ** 2 >= grid.cells.size:
-                        # Patching that many tiles (each grown by the inflation reach) costs
-                        # more than inflating the grid once.
-                        updated[tier] = build_tier_maps(grid, tier, self.rover, self.planning)
+                        relaxed[tier] = False
                     else:
-                        updated[tier] = build_tier_maps(grid, tier, self.rover, self.planning,
-                                                        previous=old, windows=windows)
+                        reach = max(kernel_reach(cached_spans(r, grid.resolution_m))
+                                    for r in (old.forward_radius_m, old.turn_radius_m)) + 1
+                        if sum((r1 - r0 + 2 * reach) * (c1 - c0 + 2 * reach)
+                               for r0, r1, c0, c1 in windows) >= REBUILD_SHARE * grid.cells.size:
+                            # Patching that much (each window grown by the inflation reach)
+                            # costs more than inflating the grid once.
+                            updated[tier] = build_tier_maps(grid, tier, self.rover, self.planning)
+                            relaxed[tier] = _relaxed(old, updated[tier])
+                        else:
+                            updated[tier] = build_tier_maps(grid, tier, self.rover, self.planning,
+                                                            previous=old, windows=windows)
+                            relaxed[tier] = _relaxed(old, updated[tier], windows, reach)
+                            counts["patched"] += 1
                 else:
                     updated[tier] = build_tier_maps(grid, tier, self.rover, self.planning)
+                    relaxed[tier] = True
+                if relaxed[tier]:
+                    # A cheaper move can make learned heuristic values overestimate.
+                    self._memories.pop(tier, None)
             return updated[tier]
+
+        def is_relaxed(tier: int) -> bool:
+            maps_of(tier)
+            return relaxed[tier]
 
         result: PlanResult | None = None
         last = self._result
         if last is not None and last.ok and query == self._query and all(
                 t in cached for t in range(1, last.tier + 1)):
             tiers = range(1, last.tier + 1)
-            if not any(_relaxed(cached[t][1], maps_of(t)) for t in tiers) and _path_intact(
+            if not any(is_relaxed(t) for t in tiers) and _path_intact(
                     cached[last.tier][1], maps_of(last.tier), last.lattice):
                 # Same lattice path; the smoothing is redone since a shortcut may now be blocked.
                 cols = grid.shape[1]
@@ -163,15 +291,18 @@ class Replanner:
                 result = assemble(grid, maps_of(last.tier), outcome, start, goal_xy, goal_yaw_rad, 0,
                                   [last.reason] if last.reason else [])
         reused = result is not None
+        learned = 0
         failures: dict[int, TierOutcome] = {}
         known: dict[int, TierOutcome] = {}
         if result is None:
+            taught = {t: (m, m.searches) for t, m in self._memories.items() if m.searches > 0}
             # A tier that failed for this request still fails if none of its cells got freer
             # or cheaper: infeasibility only grows as free sets shrink.
             known = {t: f for t, f in self._failures.items()
-                     if query == self._query and t in cached and not _relaxed(cached[t][1], maps_of(t))}
+                     if query == self._query and t in cached and not is_relaxed(t)}
             result = plan_over_tiers(grid, maps_of, start, goal_xy, goal_yaw_rad, self.planning,
-                                     self.workspace, known, failures)
+                                     self.workspace, known, failures, self._memories)
+            learned = sum(1 for t, (m, n) in taught.items() if self._memories.get(t) is m and m.searches > n)
         elif last is not None:
             failures = {t: f for t, f in self._failures.items() if t < last.tier}
         if rebuilt:
@@ -180,5 +311,6 @@ class Replanner:
         self._query = query
         self._result = result
         self._failures = failures
-        self.stats = ReplanStats(counts["changed"], counts["windows"], rebuilt, reused, len(known))
+        self.stats = ReplanStats(counts["changed"], counts["windows"], rebuilt, reused, len(known), learned,
+                                 counts["patched"])
         return result

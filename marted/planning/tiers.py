@@ -23,21 +23,26 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from numba import njit
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid
 from marted.planning.astar import DIAGONAL, STRAIGHT
-from marted.planning.inflate import forward_radius_m, inflate, kernel_reach, kernel_spans, turn_radius_m
+from marted.planning.inflate import cached_spans, forward_radius_m, inflate, kernel_reach, turn_radius_m
 
 BoolArray = npt.NDArray[np.bool_]
 Int64Array = npt.NDArray[np.int64]
 
 TIERS = (1, 2, 3)
+_CONVEX = int(Cell.CONVEX)
+_CONCAVE = int(Cell.CONCAVE)
+_UNKNOWN = int(Cell.UNKNOWN)
 
 
 @dataclass(frozen=True, slots=True)
 class TierMaps:
-    """What one A* run searches over (all arrays ``[row, col]``)."""
+    """What one A* run searches over (all arrays ``[row, col]``, never modified once built:
+    maps patched from these may share the arrays a change did not touch)."""
 
     tier: int
     forward_radius_m: float
@@ -61,17 +66,22 @@ def tier_radii(tier: int, rover: RoverConfig, planning: PlanningConfig) -> tuple
 def tier_masks(grid: OccupancyGrid, tier: int, rover: RoverConfig,
                planning: PlanningConfig) -> tuple[BoolArray, BoolArray, BoolArray]:
     """(obstacle, shallow concave, unknown-at-a-cost) masks for a tier."""
-    cells = grid.cells
+    return _masks(grid.cells, grid.depth_m, tier, rover, planning)
+
+
+def _masks(cells: npt.NDArray[np.uint8], depth_m: npt.NDArray[np.float64] | None, tier: int,
+           rover: RoverConfig, planning: PlanningConfig) -> tuple[BoolArray, BoolArray, BoolArray]:
+    """:func:`tier_masks` of any block of cells (each cell's class depends on that cell alone)."""
     convex = cells == Cell.CONVEX
     concave = cells == Cell.CONCAVE
     unknown = cells == Cell.UNKNOWN
     shallow = np.zeros(cells.shape, dtype=np.bool_)
-    if tier == 3 and grid.depth_m is not None:
+    if tier == 3 and depth_m is not None:
         with np.errstate(invalid="ignore"):
             # A crater's depth in the grid is the deepest point the LIDAR saw: from a 0.35 m
             # sensor that is a lower bound, so tier 3 crosses only where the depth times a
             # safety factor is still shallower than the wheel clearance.
-            depth = grid.depth_m * planning.tier3_depth_safety_factor
+            depth = depth_m * planning.tier3_depth_safety_factor
             shallow = concave & np.isfinite(depth) & (depth < rover.wheel_clearance_m)
     obstacle = convex | (concave & ~shallow)
     if planning.unknown_policy == "blocked":
@@ -93,34 +103,137 @@ def build_tier_maps(grid: OccupancyGrid, tier: int, rover: RoverConfig, planning
     """The maps of one tier; with ``previous`` and ``windows`` only those windows are re-inflated.
 
     Each window is given in grid cells ``(r0, r1, c0, c1)`` around changed cells; it is grown by
-    the inflation reach here, so the result equals a full rebuild.
+    the inflation reach here, so the result equals a full rebuild. ``previous`` must be this
+    tier's maps of a grid of the same shape under the same radii, else the maps are rebuilt.
     """
     if tier not in TIERS:
         raise ValueError(f"tier must be one of {TIERS}, got {tier}")
     res = grid.resolution_m
     r_fwd, r_turn = tier_radii(tier, rover, planning)
-    obstacle, shallow, unknown = tier_masks(grid, tier, rover, planning)
     border = planning.border_blocked
-    spans_f = kernel_spans(r_fwd, res)
-    spans_t = kernel_spans(r_turn, res)
-    if previous is None or windows is None:
+    spans_f = cached_spans(r_fwd, res)
+    spans_t = cached_spans(r_turn, res)
+    if (previous is None or windows is None or previous.tier != tier
+            or previous.forward_free.shape != grid.cells.shape
+            or (previous.forward_radius_m, previous.turn_radius_m) != (r_fwd, r_turn)):
+        obstacle, shallow, unknown = tier_masks(grid, tier, rover, planning)
         blocked_fwd = inflate(obstacle, r_fwd, res, border, spans=spans_f)
         blocked_turn = inflate(obstacle, r_turn, res, border, spans=spans_t)
         shallow_zone = (inflate(shallow, r_fwd, res, False, spans=spans_f) if shallow.any()
                         else np.zeros_like(shallow))
+        cost_straight, cost_diag = _costs(unknown, shallow_zone, planning)
     else:
-        blocked_fwd = ~previous.forward_free
-        blocked_turn = ~previous.turn_free
-        shallow_zone = previous.shallow_zone.copy()
-        reach_f = kernel_reach(spans_f) + 1
-        reach_t = kernel_reach(spans_t) + 1
-        for r0, r1, c0, c1 in windows:
-            win_f = (r0 - reach_f, r1 + reach_f, c0 - reach_f, c1 + reach_f)
-            inflate(obstacle, r_fwd, res, border, out=blocked_fwd, window=win_f, spans=spans_f)
-            inflate(obstacle, r_turn, res, border, out=blocked_turn,
-                    window=(r0 - reach_t, r1 + reach_t, c0 - reach_t, c1 + reach_t), spans=spans_t)
-            inflate(shallow, r_fwd, res, False, out=shallow_zone, window=win_f, spans=spans_f)
-    cost_straight, cost_diag = _costs(unknown, shallow_zone, planning)
+        obstacle, shallow, blocked_fwd, blocked_turn, shallow_zone, cost_straight, cost_diag = _patch(
+            grid, tier, rover, planning, previous, windows, spans_f, spans_t)
     return TierMaps(tier=tier, forward_radius_m=r_fwd, turn_radius_m=r_turn, obstacle=obstacle,
                     shallow=shallow, shallow_zone=shallow_zone, forward_free=~blocked_fwd,
                     turn_free=~blocked_turn, cost_straight=cost_straight, cost_diag=cost_diag)
+
+
+@njit(cache=True, nogil=True)
+def _window_masks(cells: npt.NDArray[np.uint8], depth: npt.NDArray[np.float64], use_depth: bool,
+                  blocked_unknown: bool, safety: float, clearance_m: float, obstacle: BoolArray,
+                  shallow: BoolArray, r0: int, r1: int, c0: int, c1: int) -> None:
+    """:func:`_masks` (obstacle, shallow) written in place over one window, cell by cell with
+    the same arithmetic, so a patch equals a rebuild bit for bit."""
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            v = cells[r, c]
+            sh = False
+            if v == _CONCAVE and use_depth:
+                d = depth[r, c] * safety
+                sh = bool(np.isfinite(d) and d < clearance_m)
+            shallow[r, c] = sh
+            obstacle[r, c] = (v == _CONVEX or (v == _CONCAVE and not sh)
+                              or (blocked_unknown and v == _UNKNOWN))
+
+
+@njit(cache=True, nogil=True)
+def _window_cost(cells: npt.NDArray[np.uint8], shallow_zone: BoolArray, blocked_unknown: bool,
+                 unknown_factor: float, concave_cost: float, r: int, c: int) -> tuple[int, int]:
+    """:func:`_costs` of one cell (the same arithmetic): (straight, diagonal)."""
+    factor = 1.0
+    if not blocked_unknown and cells[r, c] == _UNKNOWN:
+        factor = unknown_factor
+    if shallow_zone[r, c]:
+        factor = max(factor, concave_cost)
+    return int(np.rint(STRAIGHT * factor)), int(np.rint(DIAGONAL * factor))
+
+
+@njit(cache=True, nogil=True)
+def _window_costs_differ(cells: npt.NDArray[np.uint8], shallow_zone: BoolArray, blocked_unknown: bool,
+                         unknown_factor: float, concave_cost: float, cost_straight: Int64Array,
+                         cost_diag: Int64Array, r0: int, r1: int, c0: int, c1: int) -> bool:
+    """Whether any cell of the window would get another cost than the arrays hold."""
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            straight, diag = _window_cost(cells, shallow_zone, blocked_unknown, unknown_factor,
+                                          concave_cost, r, c)
+            if straight != cost_straight[r, c] or diag != cost_diag[r, c]:
+                return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _window_costs(cells: npt.NDArray[np.uint8], shallow_zone: BoolArray, blocked_unknown: bool,
+                  unknown_factor: float, concave_cost: float, cost_straight: Int64Array,
+                  cost_diag: Int64Array, r0: int, r1: int, c0: int, c1: int) -> None:
+    """:func:`_costs` written in place over one window."""
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            cost_straight[r, c], cost_diag[r, c] = _window_cost(cells, shallow_zone, blocked_unknown,
+                                                                unknown_factor, concave_cost, r, c)
+
+
+def _patch(grid: OccupancyGrid, tier: int, rover: RoverConfig, planning: PlanningConfig,
+           previous: TierMaps, windows: list[tuple[int, int, int, int]], spans_f: Int64Array,
+           spans_t: Int64Array) -> tuple[BoolArray, BoolArray, BoolArray, BoolArray, BoolArray,
+                                         Int64Array, Int64Array]:
+    """The previous maps with only the windows recomputed; everything outside a window grown
+    by the inflation reach is unchanged, so the work scales with the change, not the grid.
+
+    A cell's masks depend on that cell alone: they are recomputed on the windows themselves.
+    Blocked cells and the shallow zone change at most ``reach`` cells further out; the costs
+    follow the unknown cells (in the window) and the shallow zone (in the grown window).
+    """
+    res = grid.resolution_m
+    r_fwd, r_turn = previous.forward_radius_m, previous.turn_radius_m
+    border = planning.border_blocked
+    rows, cols = grid.cells.shape
+    obstacle = previous.obstacle.copy()
+    shallow = previous.shallow.copy()
+    blocked_fwd = ~previous.forward_free
+    blocked_turn = ~previous.turn_free
+    cost_straight = previous.cost_straight
+    cost_diag = previous.cost_diag
+    reach_f = kernel_reach(spans_f) + 1
+    reach_t = kernel_reach(spans_t) + 1
+    depth = grid.depth_m
+    use_depth = tier == 3 and depth is not None
+    depth_arr = np.ascontiguousarray(depth, dtype=np.float64) if use_depth else np.zeros((1, 1))
+    blocked_unknown = planning.unknown_policy == "blocked"
+    for r0, r1, c0, c1 in windows:
+        _window_masks(grid.cells, depth_arr, use_depth, blocked_unknown, planning.tier3_depth_safety_factor,
+                      rover.wheel_clearance_m, obstacle, shallow, max(0, r0), min(rows, r1), max(0, c0),
+                      min(cols, c1))
+    # Tiers 1 and 2 never have shallow cells; tier 3 only near craters.
+    zoned = bool(shallow.any() or previous.shallow.any())
+    shallow_zone = previous.shallow_zone.copy() if zoned else previous.shallow_zone
+    cost_windows = []
+    for r0, r1, c0, c1 in windows:
+        win_f = (r0 - reach_f, r1 + reach_f, c0 - reach_f, c1 + reach_f)
+        inflate(obstacle, r_fwd, res, border, out=blocked_fwd, window=win_f, spans=spans_f)
+        inflate(obstacle, r_turn, res, border, out=blocked_turn,
+                window=(r0 - reach_t, r1 + reach_t, c0 - reach_t, c1 + reach_t), spans=spans_t)
+        if zoned:
+            inflate(shallow, r_fwd, res, False, out=shallow_zone, window=win_f, spans=spans_f)
+        cost_windows.append((max(0, win_f[0]), min(rows, win_f[1]), max(0, win_f[2]), min(cols, win_f[3])))
+    # Costs follow the unknown cells and the shallow zone, both settled inside win_f now. A rock
+    # on free ground changes neither: the previous cost arrays are then shared (maps are never
+    # modified once built).
+    args = (grid.cells, shallow_zone, blocked_unknown, planning.unknown_cost_factor, planning.tier3_concave_cost)
+    if any(_window_costs_differ(*args, cost_straight, cost_diag, *box) for box in cost_windows):
+        cost_straight, cost_diag = cost_straight.copy(), cost_diag.copy()
+        for box in cost_windows:
+            _window_costs(*args, cost_straight, cost_diag, *box)
+    return obstacle, shallow, blocked_fwd, blocked_turn, shallow_zone, cost_straight, cost_diag

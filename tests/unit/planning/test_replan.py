@@ -43,18 +43,44 @@ def outcome(planner, grid, start, goal):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_incremental_maps_equal_a_rebuild(seed):
+@pytest.mark.parametrize("policy", ["traversable", "blocked"])
+def test_incremental_maps_equal_a_rebuild(seed, policy):
     rng = np.random.default_rng(seed)
+    planning = PLANNING.model_copy(update={"unknown_policy": policy})
     grid = random_rmc_layout(seed, 0.05).grid
-    new = mutate(grid, rng)
-    _, windows = changed_windows(grid, new)
-    assert windows
-    for tier in TIERS:
-        old = build_tier_maps(grid, tier, ROVER, PLANNING)
-        inc = build_tier_maps(new, tier, ROVER, PLANNING, previous=old, windows=windows)
-        full = build_tier_maps(new, tier, ROVER, PLANNING)
-        for name in ("forward_free", "turn_free", "shallow_zone", "cost_straight", "cost_diag"):
-            assert np.array_equal(getattr(inc, name), getattr(full, name)), (tier, name)
+    for _ in range(3):
+        new = mutate(grid, rng)
+        if seed % 2:
+            # A change on the border and a shallow crater (tier 3 crosses it at a cost).
+            cells, depth = new.cells.copy(), new.depth_m.copy()
+            cells[0:3, 10:14] = Cell.CONVEX
+            cells[30:33, 60:63] = Cell.CONCAVE
+            depth[30:33, 60:63] = 0.01
+            new = OccupancyGrid(0.0, 0.0, 0.05, cells, depth, new.t_s)
+        _, windows = changed_windows(grid, new)
+        assert windows
+        for tier in TIERS:
+            old = build_tier_maps(grid, tier, ROVER, planning)
+            inc = build_tier_maps(new, tier, ROVER, planning, previous=old, windows=windows)
+            full = build_tier_maps(new, tier, ROVER, planning)
+            for name in ("obstacle", "shallow", "forward_free", "turn_free", "shallow_zone", "cost_straight",
+                         "cost_diag"):
+                assert np.array_equal(getattr(inc, name), getattr(full, name)), (tier, name)
+            if tier == 3 and seed % 2:
+                assert full.shallow_zone.any()
+        grid = new
+
+
+def test_a_large_change_rebuilds_the_maps_and_still_equals_a_fresh_plan():
+    replanner = Replanner(ROVER, PLANNING)
+    start, goal = Waypoint(0.9, 1.6, 0.0), (6.2, 2.0)
+    replanner.plan(random_rmc_layout(0, 0.05).grid, start, goal)
+    other = random_rmc_layout(1, 0.05).grid  # a new field: far too many windows to patch
+    result = replanner.plan(other, start, goal)
+    assert replanner.stats.windows >= 2 and not replanner.stats.rebuilt
+    assert replanner.stats.patched_tiers == 0
+    fresh = Planner(ROVER, PLANNING).plan(other, start, goal)
+    assert (result.ok, result.tier, result.cost) == (fresh.ok, fresh.tier, fresh.cost)
 
 
 def test_replan_equals_a_fresh_plan_over_a_stream_of_sweeps():
@@ -98,7 +124,7 @@ def test_reuse_only_when_the_change_cannot_matter():
     cells[70:74, 100:104] = Cell.CONVEX
     far = OccupancyGrid(0.0, 0.0, 0.05, cells, grid.depth_m)
     again = replanner.plan(far, start, goal)
-    assert replanner.stats.reused and again.expansions == 0
+    assert replanner.stats.reused and again.expansions == 0 and replanner.stats.patched_tiers == 1
     assert again.cost == first.cost and again.waypoints == first.waypoints
     # A rock on the path: search again, and agree with a fresh plan.
     r, c = (int(v) for v in first.lattice[len(first.lattice) // 2, :2])
@@ -127,3 +153,14 @@ def test_new_geometry_rebuilds():
     assert replanner.stats.rebuilt and not replanner.stats.reused
     assert result.cost == Planner(ROVER, PLANNING).plan(b, start, goal).cost
     assert math.isfinite(result.cost)
+
+
+def test_a_patch_against_maps_of_other_radii_rebuilds():
+    grid = random_rmc_layout(3, 0.05).grid
+    new = mutate(grid, np.random.default_rng(3))
+    _, windows = changed_windows(grid, new)
+    wider = PLANNING.model_copy(update={"margin_m": 0.15})
+    old = build_tier_maps(grid, 1, ROVER, wider)  # other radii: nothing of it may be reused
+    inc = build_tier_maps(new, 1, ROVER, PLANNING, previous=old, windows=windows)
+    full = build_tier_maps(new, 1, ROVER, PLANNING)
+    assert np.array_equal(inc.forward_free, full.forward_free) and np.array_equal(inc.turn_free, full.turn_free)
