@@ -17,7 +17,10 @@ Fidelity: the floor is a single-valued height field (no overhangs, no loose rego
 deformation under the wheels, no dug holes in the mining zone); rocks are smooth rotationally
 symmetric bumps, not irregular stones; the walls are perfect boxes (no panels, seams or lean);
 the bin is a solid box (its open top is not modelled); outside the arena the floor is the plane
-z = 0. Surfaces have no reflectivity (every surface returns the beam).
+z = 0. Surfaces have no reflectivity (every surface returns the beam). Obstacles are placed at
+random like the arena crew's, but a draw that leaves no lane ``sim.terrain.min_passage_m`` wide
+across the obstacle zone is drawn again (a field no rover of this size can cross says nothing
+about the software); ``min_passage_m = 0`` keeps every draw.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy import ndimage
 
 from marted.arena import ArenaMap
 from marted.config import Config, ConfigError
@@ -335,7 +339,51 @@ def _add_crater(h: FloatArray, x: FloatArray, y: FloatArray, crater: Crater, rim
     h[sj, si] += bowl + rim
 
 
+PASSAGE_CELL_M = 0.02
+MAX_LAYOUT_DRAWS = 200
+# A crater's rim ridge reaches about 1.3 R (rim half-width 0.15 R): its footprint, as a fraction
+# of the diameter, for spacing and lanes.
+CRATER_RIM_REACH = 0.65
+
+
+def widest_passage_m(config: Config, footprints: Sequence[tuple[float, float, float]]) -> float:
+    """The widest lane (to ``PASSAGE_CELL_M``) clear of the discs ``(x, y, radius)`` and the side
+    walls that joins the start zone to the mining zone through the obstacle zone."""
+    a = config.arena
+    xs = np.arange(a.start_zone_end_m - 0.5, a.obstacle_zone_end_m + 0.5, PASSAGE_CELL_M)
+    ys = np.arange(0.0, a.width_m + 1e-9, PASSAGE_CELL_M)
+    gx, gy = np.meshgrid(xs, ys)
+    blocked = np.zeros(gx.shape, dtype=bool)
+    for x, y, r in footprints:
+        blocked |= np.hypot(gx - x, gy - y) <= r
+    blocked[0, :] = blocked[-1, :] = True
+    clearance = ndimage.distance_transform_edt(~blocked) * PASSAGE_CELL_M
+    # Lane width w passes where the cells with clearance >= w / 2 join the two ends: bisection.
+    lo, hi = 0.0, a.width_m
+    while hi - lo > PASSAGE_CELL_M / 2:
+        mid = 0.5 * (lo + hi)
+        lab, _ = ndimage.label(clearance >= mid / 2)
+        left, right = set(lab[:, 0][lab[:, 0] > 0].tolist()), set(lab[:, -1][lab[:, -1] > 0].tolist())
+        lo, hi = (mid, hi) if left & right else (lo, mid)
+    return lo
+
+
 def _place_obstacles(config: Config, rng: np.random.Generator) -> tuple[list[Rock], list[Crater]]:
+    """Random layouts (see :func:`_draw_layout`) until one leaves a lane ``min_passage_m`` wide."""
+    tc = config.sim.terrain
+    for _ in range(MAX_LAYOUT_DRAWS):
+        rocks, craters = _draw_layout(config, rng)
+        if tc.min_passage_m <= 0:
+            return rocks, craters
+        footprints = [(r.x_m, r.y_m, r.diameter_m / 2.0) for r in rocks] + [
+            (c.x_m, c.y_m, CRATER_RIM_REACH * c.diameter_m) for c in craters]
+        if widest_passage_m(config, footprints) >= tc.min_passage_m:
+            return rocks, craters
+    raise WorldError(f"no layout of {tc.rocks} rocks and {tc.craters} craters in {MAX_LAYOUT_DRAWS} draws "
+                     f"leaves a lane {tc.min_passage_m} m wide; lower sim.terrain.min_passage_m")
+
+
+def _draw_layout(config: Config, rng: np.random.Generator) -> tuple[list[Rock], list[Crater]]:
     """Rejection sampling: whole footprints inside the obstacle zone, off the walls, not overlapping."""
     tc = config.sim.terrain
     a = config.arena
@@ -360,7 +408,7 @@ def _place_obstacles(config: Config, rng: np.random.Generator) -> tuple[list[Roc
         d = float(rng.uniform(*tc.crater_diameter_m))
         depth = float(rng.uniform(*tc.crater_depth_m))
         # The rim reaches about 1.3 R: keep it clear of neighbours too.
-        cx, cy = place(0.65 * d, "crater")
+        cx, cy = place(CRATER_RIM_REACH * d, "crater")
         craters.append(Crater(cx, cy, d, depth))
     rocks = []
     for _ in range(tc.rocks):

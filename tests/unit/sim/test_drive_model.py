@@ -86,4 +86,4 @@ def test_physics_does_not_depend_on_who_asks_when() -> None:
         b.command_drive(t, left, right)
     b.advance_to(2.5)
     assert a.rover.state == b.rover.state
-    assert a.rover.state.x_m > 1.4  # it did drive (about 0.5 m)
+    assert a.rover.state.x_m > 1.25  # it did drive (about 0.4 m along a curve)

@@ -12,7 +12,7 @@ import pytest
 from marted.cli import main as cli_main
 from marted.config import Box, Config, ConfigError
 from marted.sim.lidar_model import rot_x, rot_y
-from marted.sim.world import Crater, Rock, World, WorldError, wall_boxes
+from marted.sim.world import CRATER_RIM_REACH, Crater, Rock, World, WorldError, wall_boxes, widest_passage_m
 
 CONFIG = Config()
 
@@ -179,6 +179,29 @@ def test_impossible_placement_is_a_clear_error() -> None:
                                                "crater_diameter_m": (0.45, 0.475)}})
     with pytest.raises(WorldError, match="cannot place 20 rocks and 20 craters"):
         World.generate(cfg, 1)
+
+
+def test_widest_passage_against_hand_made_lanes() -> None:
+    assert widest_passage_m(CONFIG, []) == pytest.approx(CONFIG.arena.width_m, abs=0.05)
+    # One disc of radius 0.5 at y = 1.0: the lane above it is 3.78 - 1.5 = 2.28 m wide.
+    assert widest_passage_m(CONFIG, [(3.0, 1.0, 0.5)]) == pytest.approx(2.28, abs=0.03)
+    # A second disc leaves a 0.7 m lane between them (and none along the walls).
+    assert widest_passage_m(CONFIG, [(3.0, 1.0, 1.0), (3.0, 3.7, 1.0)]) == pytest.approx(0.7, abs=0.03)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_generated_layouts_leave_a_lane_the_rover_fits(seed: int) -> None:
+    w = World.generate(CONFIG, seed)
+    footprints = [(r.x_m, r.y_m, r.diameter_m / 2) for r in w.rocks] + [
+        (c.x_m, c.y_m, CRATER_RIM_REACH * c.diameter_m) for c in w.craters]
+    assert widest_passage_m(CONFIG, footprints) >= CONFIG.sim.terrain.min_passage_m
+
+
+def test_no_lane_possible_is_a_clear_error_and_zero_keeps_any_draw() -> None:
+    cfg = CONFIG.with_updates(sim={"terrain": {"rocks": 8, "craters": 2, "min_passage_m": 2.5}})
+    with pytest.raises(WorldError, match=r"no layout of 8 rocks and 2 craters in 200 draws leaves a lane 2.5 m wide"):
+        World.generate(cfg, 1)
+    World.generate(cfg.with_updates(sim={"terrain": {"min_passage_m": 0.0}}), 1)
 
 
 def test_to_json_lists_every_obstacle() -> None:
