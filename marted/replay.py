@@ -45,7 +45,7 @@ from marted.io.recorder import RecordedMessage, Recording, read_recording
 from marted.localization.matching import Localizer
 from marted.messages import LidarScan, Obstacle, OccupancyGrid, PointCloud, Waypoint
 from marted.perception.detect import detect_sweep
-from marted.perception.grid import arena_grid, mark_detection
+from marted.perception.grid import MapFusion, arena_grid
 from marted.perception.result import PerceptionError, arena_region
 from marted.perception.sweep import FRONT_STEP, STEP_RAD, BodyPose, assemble_sweep
 from marted.planning.planner import PlanningError
@@ -159,6 +159,7 @@ class _Replay:
         self.base_grid = arena_grid(arena, config.perception.grid_resolution_m, config.arena.wall_thickness_m)
         self.replayed_grid: OccupancyGrid = self.base_grid
         self.grid: OccupancyGrid = self.base_grid  # in force for planning
+        self.fusion = MapFusion(self.base_grid)
         self.scans: dict[int, LidarScan] = {}
         self.last_pose_yaw: float | None = None
         self.cloud: tuple[int, bytes] | None = None
@@ -276,7 +277,7 @@ class _Replay:
             s.mismatches.append({**base, "what": pending[1]})
             return
         detection = pending[1]
-        self.replayed_grid = mark_detection(self.grid, detection)
+        self.replayed_grid = self.fusion.add(detection)
         replayed = list(detection.obstacles)
         problems: list[str] = []
         if len(replayed) != len(recorded):

@@ -99,3 +99,72 @@ def mark_detection(base: OccupancyGrid, detection: Detection) -> OccupancyGrid:
             d = depth[r[keep], c[keep]]
             depth[r[keep], c[keep]] = np.fmax(d, obstacle.height_m)
     return OccupancyGrid(base.origin_x_m, base.origin_y_m, res, cells, depth, base.t_s)
+
+
+class MapFusion:
+    """The rover's map over a mission: every sweep fused in, the nearest view of a cell wins.
+
+    :func:`mark_detection` alone only ever adds: a false crater from one sweep, or a crater
+    marked larger from afar than it is, would stay in the map for the rest of the run and
+    close the narrow ways the rover needs to turn in. Range matters for a low sensor: the
+    returns thin out and graze the ground with distance (thesis 4.3: detection falls from
+    0.5 m to 2.5 m), so a cell keeps the class its nearest view gave it. Per cell the fusion
+    keeps the range of the view its class came from; a later sweep sets the class of the cells
+    it observes (obstacles and hidden ground it marks, ground it sees plainly:
+    ``Detection.ground_xy_m``) where it looks from no farther than that range plus
+    ``slack_m``. An obstacle needs no closer view to be added to ground seen from afar, only
+    to ground seen from nearer, and hidden ground never overrides ground seen before: losing
+    sight of a cell says nothing new about it. The walls of the base grid never change.
+    """
+
+    def __init__(self, base: OccupancyGrid, slack_m: float = 0.3) -> None:
+        if not slack_m >= 0:
+            raise PerceptionError(f"fusion slack must be >= 0 m (got {slack_m})")
+        self.base = base
+        self.slack_m = slack_m
+        self.fixed = base.cells != Cell.FREE
+        self.range_m = np.full(base.cells.shape, np.inf)
+        self.grid = base
+        rows, cols = base.cells.shape
+        res = base.resolution_m
+        self._cx = base.origin_x_m + (np.arange(cols) + 0.5) * res
+        self._cy = base.origin_y_m + (np.arange(rows) + 0.5) * res
+
+    def add(self, detection: Detection) -> OccupancyGrid:
+        """Fuse one sweep's detection; returns (and keeps as ``grid``) the new map."""
+        base = self.base
+        # This sweep alone, on the bare arena: what it says about each cell it observed.
+        alone = mark_detection(base, detection)
+        assert alone.depth_m is not None and self.grid.depth_m is not None
+        marked = (alone.cells != Cell.FREE) & ~self.fixed
+        seen = np.zeros(base.cells.shape, dtype=bool)
+        rows, cols = base.cells.shape
+        g = detection.ground_xy_m
+        if g.shape[0]:
+            c = np.floor((g[:, 0] - base.origin_x_m) / base.resolution_m).astype(np.int64)
+            r = np.floor((g[:, 1] - base.origin_y_m) / base.resolution_m).astype(np.int64)
+            ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+            seen[r[ok], c[ok]] = True
+        seen &= ~marked & ~self.fixed
+        sx, sy = detection.sensor_xyz_m[0], detection.sensor_xyz_m[1]
+        view_m = np.hypot(self._cx[None, :] - sx, self._cy[:, None] - sy)
+        closer = view_m <= self.range_m + self.slack_m
+        cells = self.grid.cells.copy()
+        depth = self.grid.depth_m.copy()
+        hidden = alone.cells == Cell.UNKNOWN
+        obstacle = marked & ~hidden
+        # Obstacles: over anything not seen nearer (never seen: range infinite). Among obstacles
+        # the stricter class stays, as in mark_detection: a rock's cell never turns crater.
+        set_obstacle = obstacle & closer & ~((cells == Cell.CONVEX) & (alone.cells == Cell.CONCAVE))
+        # Hidden ground: only where nothing was ever seen.
+        set_hidden = hidden & np.isinf(self.range_m) & (cells == Cell.FREE)
+        set_ground = seen & closer
+        cells[set_ground] = Cell.FREE
+        depth[set_ground] = np.nan
+        self.range_m[set_ground] = view_m[set_ground]
+        cells[set_hidden] = Cell.UNKNOWN
+        cells[set_obstacle] = alone.cells[set_obstacle]
+        depth[set_obstacle] = alone.depth_m[set_obstacle]
+        self.range_m[set_obstacle] = view_m[set_obstacle]
+        self.grid = OccupancyGrid(base.origin_x_m, base.origin_y_m, base.resolution_m, cells, depth, base.t_s)
+        return self.grid
