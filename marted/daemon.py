@@ -15,8 +15,11 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
+import threading
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
@@ -42,9 +45,10 @@ from marted.messages import (
     WheelOdometry,
 )
 from marted.perception.detect import detect_sweep
-from marted.perception.grid import arena_grid, mark_detection
+from marted.perception.grid import MapFusion, arena_grid
 from marted.perception.result import Detection, PerceptionError, arena_region
 from marted.perception.sweep import assemble_sweep, ground_range_pitches, pose_interpolator
+from marted.planning.footprint import rotation_clear
 from marted.planning.planner import PlanningError, PlanResult
 from marted.planning.replan import Replanner
 from marted.planning.tiers import TierMaps, build_tier_maps
@@ -52,6 +56,20 @@ from marted.sdnotify import Notifier
 from marted.tasks import TaskRunner, TaskSpec
 
 log = structlog.get_logger(__name__)
+
+# Scans a sweep takes at its last gimbal offset, while the servos catch up (see Daemon.sweep).
+SWEEP_TAIL_SCANS = 4
+# Niceness of the worker that runs localization, detection and planning (see Daemon.offload).
+WORK_NICE = 5
+
+
+def _lower_priority() -> None:
+    """Lower this thread's CPU priority (Linux: niceness is per thread). Raising niceness
+    needs no privilege; where the platform has no per-thread niceness nothing changes."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORK_NICE)
+    except (AttributeError, OSError) as err:
+        log.info("work_priority_unchanged", error=str(err))
 
 T = TypeVar("T")
 _LIDAR_CHECK_S = 1.0  # idle LIDAR link check period
@@ -128,10 +146,12 @@ class Daemon:
         # Map and plans.
         self.base_grid = arena_grid(self.arena, config.perception.grid_resolution_m, config.arena.wall_thickness_m)
         self.grid: OccupancyGrid = self.base_grid
+        self.fusion = MapFusion(self.base_grid)
         self.detections: list[Detection] = []
         self.replanner = Replanner(config.rover, config.planning)
         # Tier-1 maps of the current grid for turn and reverse checks (key: unknown blocked).
         self._turn_maps: dict[bool, tuple[OccupancyGrid, TierMaps]] = {}
+        self._executor: ThreadPoolExecutor | None = None
         # Drive.
         r = config.rover
         self.follow_params = FollowParams(r.max_speed_m_s, r.max_accel_m_s2, math.radians(r.max_turn_rate_dps),
@@ -187,6 +207,10 @@ class Daemon:
                 await dev.stop()
             except DeviceError as err:
                 log.warning("device_stop_failed", device=type(dev).__name__, error=str(err))
+        if self._executor is not None:
+            executor, self._executor = self._executor, None
+            # Let a computation in flight finish (its caller is gone), without blocking the loop.
+            await asyncio.get_running_loop().run_in_executor(None, executor.shutdown)
 
     # ------------------------------------------------------------------ faults
     def set_fault(self, name: str, reason: str) -> None:
@@ -377,10 +401,18 @@ class Daemon:
 
     # ------------------------------------------------------------------ helpers for the mission
     async def offload(self, fn: Callable[..., T], *args: Any) -> T:
-        """Run ``fn`` in the executor; virtual time holds still while it runs."""
+        """Run ``fn`` in the work executor; virtual time holds still while it runs.
+
+        Localization, detection and planning run in one worker thread of lower CPU priority
+        (nice ``WORK_NICE``): on a busy core the scheduler then gives the event loop, and with
+        it the 16 ms attitude task, the processor first. One worker, so they run in turn, as
+        the mission asks for them.
+        """
         loop = asyncio.get_running_loop()
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="marted-work", initializer=_lower_priority)
         with hold_time(loop):
-            return await loop.run_in_executor(None, fn, *args)
+            return await loop.run_in_executor(self._executor, fn, *args)
 
     async def wait(self, duration_s: float, *, check: bool = True) -> None:
         end = self.clock.now_s() + duration_s
@@ -530,12 +562,18 @@ class Daemon:
         pitches = self.sweep_pitches_rad()
         self.set_gimbal_offsets(0.0, pitches[0])
         await self.wait(0.3)
-        # One offset per scan period; each scan carries the gimbal angles at its own time, so
-        # the servo lag does not matter for assembly.
-        scans_task = asyncio.ensure_future(self.take_scans(len(pitches)))
+        # One offset per scan period, each sent to the servos at once: left to the 100 ms gimbal
+        # task, only every fourth offset would reach them and the scan lines on the far ground
+        # would lie four times as far apart as planned (hidden-ground cues read such gaps as
+        # crater shadows). Each scan carries the gimbal angles at its own time, so the servo lag
+        # does not matter for assembly.
+        # The servos trail the commands by a scan or two, most where the steps are largest (the
+        # steep end, near the rover): a few more scans at the last offset let them arrive there.
+        scans_task = asyncio.ensure_future(self.take_scans(len(pitches) + SWEEP_TAIL_SCANS))
         try:
             for pitch in pitches:
                 self.set_gimbal_offsets(0.0, pitch)
+                await self._gimbal_step()
                 await asyncio.sleep(0.025)
             scans = await scans_task
         finally:
@@ -564,7 +602,7 @@ class Daemon:
             return None
         self.metrics.sweeps += 1
         self.detections.append(detection)
-        self.grid = mark_detection(self.grid, detection)
+        self.grid = self.fusion.add(detection)
         if self.recorder is not None:
             for cloud in clouds:
                 self.recorder.cloud(cloud)
@@ -583,6 +621,24 @@ class Daemon:
         start = Waypoint(pose.x_m, pose.y_m, pose.yaw_rad)
         try:
             result = await self.offload(self.replanner.plan, self.grid, start, goal_xy, goal_yaw_rad)
+            if not result.ok:
+                # The tracked pose is good to a few centimetres, so the rover may stand on either
+                # side of a cell edge. Stopped against an inflated obstacle, its own cell may have
+                # no move out (a diagonal's corner cell blocked) where the neighbouring cell has:
+                # plan from the cells next to it, nearest first (the first leg then starts within
+                # one cell of the planned line, inside the margin).
+                res = self.grid.resolution_m
+                for dx, dy in sorted(((i, j) for i in (-1, 0, 1) for j in (-1, 0, 1) if i or j),
+                                     key=lambda d: math.hypot(*d)):
+                    near = Waypoint(pose.x_m + dx * res, pose.y_m + dy * res, pose.yaw_rad)
+                    try:
+                        retry = await self.offload(self.replanner.plan, self.grid, near, goal_xy, goal_yaw_rad)
+                    except PlanningError:
+                        continue  # that cell is inside the obstacles or off the grid
+                    if retry.ok:
+                        log.info("plan_from_next_cell", dx_m=round(dx * res, 3), dy_m=round(dy * res, 3))
+                        start, result = near, retry
+                        break
         except PlanningError as err:
             return PlanResult(False, 0, (), 0.0, 0, 0.0, 0, str(err))
         self.metrics.plans += 1
@@ -627,6 +683,16 @@ class Daemon:
         free = self._tier1_maps(seen_only).turn_free
         r, c = self.grid.cell_of(x_m, y_m)
         return 0 <= r < free.shape[0] and 0 <= c < free.shape[1] and bool(free[r, c])
+
+    def can_rotate(self, x_m: float, y_m: float, yaw_from_rad: float, yaw_to_rad: float) -> bool:
+        """Whether a turn in place between the yaws keeps the body and margin off obstacles.
+
+        The exact footprint swept through the turn (tier-1 obstacles, unknown cells at the
+        planner's policy), for turns too small to need the Turn Grid's whole circle.
+        """
+        rover = self.config.rover
+        return rotation_clear(self.grid, self._tier1_maps(False).obstacle, x_m, y_m, yaw_from_rad, yaw_to_rad,
+                              rover.length_m, rover.width_m, self.config.planning.margin_m)
 
     def can_back_along(self, start_xy: tuple[float, float], end_xy: tuple[float, float],
                        step_m: float = 0.025, *, seen_only: bool = True) -> bool:

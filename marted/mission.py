@@ -98,7 +98,11 @@ class Mission:
     SWEEP_SECTOR_RAD = math.radians(30.0)
     MAX_FIX_ATTEMPTS = 4
     # No path: how often one travel may back up to a place to turn and plan again.
-    MAX_NO_PATH_RECOVERIES = 3
+    MAX_NO_PATH_RECOVERIES = 5
+    # No path: how far the rover drives toward the goal for a nearer look, and the side step of
+    # the candidate points.
+    APPROACH_M = 1.0
+    APPROACH_STEP_M = 0.4
     MAX_BACKUP_M = 1.2
     BACKUP_STEP_M = 0.05
     # Reverse legs only when the rover already faces along them this closely (no spin first).
@@ -248,12 +252,34 @@ class Mission:
         if self.d.can_turn_at(pose.x_m, pose.y_m):
             await self.d.turn_to(snapped)
         else:
-            # No room to turn here: look where the rover faces (its next leg leaves straight).
-            snapped = pose.yaw_rad
+            # No room to turn here: look where the rover faces (its next leg leaves straight),
+            # back on the lattice if a small turn is clear.
+            await self._snap_to_lattice()
+            snapped = self.d.pose().yaw_rad
         self.state("sweep")
         await self.d.sweep()
         pose = self.d.pose()
         return pose.x_m, pose.y_m, snapped
+
+    async def _snap_to_lattice(self) -> None:
+        """Turn onto a 45 deg lattice heading where the Turn Grid forbids turning but the
+        footprint swept by the small turn needed is clear.
+
+        The planner's paths start on a lattice heading; a rover that stopped a few degrees off
+        it where the Turn Grid is blocked would otherwise have no path at all.
+        """
+        pose = self.d.pose()
+        step = math.pi / 4
+        tol = math.radians(self.cfg.planning.align_tolerance_deg)
+        nearest = round(pose.yaw_rad / step) * step
+        if abs(_wrap(pose.yaw_rad - nearest)) <= tol or self.d.can_turn_at(pose.x_m, pose.y_m):
+            return
+        other = nearest + math.copysign(step, _wrap(pose.yaw_rad - nearest))
+        for target in (nearest, other):
+            if self.d.can_rotate(pose.x_m, pose.y_m, pose.yaw_rad, target):
+                self.state("align", f"{math.degrees(_wrap(target - pose.yaw_rad)):+.0f} deg onto the lattice")
+                await self.d.turn_to(target)
+                return
 
     async def _plan_any(self, goals: list[tuple[float, float]], goal_yaw_rad: float
                         ) -> tuple[PlanResult, tuple[float, float]]:
@@ -279,17 +305,19 @@ class Mission:
         when a new sweep changes the map). ``goals`` are alternatives, best first; returns
         the one reached.
 
-        No path: a sweep only ever adds obstacles and hidden ground to the map, so looking
-        again from the same place cannot open a way. What can is a place to turn: a new sweep
-        may have put the rover where it cannot turn in place any more, and the planner's
-        paths turn only where there is room. The rover then backs up along the way it came
-        (or straight back) to the nearest seen ground where it can turn, sweeps facing the
-        goal from there and plans again; only with no such place, or after
-        ``MAX_NO_PATH_RECOVERIES``, does it give up.
+        No path: first a second sweep from the same place (the map keeps each cell's nearest
+        view, so a false mark that one sweep made goes when the next sees plain ground there),
+        then a short drive toward the goal for a nearer look (:meth:`_approach`). Then a place
+        to turn: a new sweep may have put the rover where it cannot turn in place
+        any more, and the planner's paths turn only where there is room. The rover then backs
+        up along the way it came (or straight back) to the nearest seen ground where it can
+        turn, sweeps facing the goal from there and plans again; only with no such place, or
+        after ``MAX_NO_PATH_RECOVERIES``, does it give up.
         """
         last_sweep: tuple[float, float, float] | None = None
         trail: list[tuple[float, float]] = []
         no_path = 0
+        looked_again: set[tuple[float, float]] = set()
         goal_xy = goals[0]
         while True:
             pose = self.d.pose()
@@ -300,14 +328,30 @@ class Mission:
                     last_sweep is None
                     or math.hypot(pose.x_m - last_sweep[0], pose.y_m - last_sweep[1]) > 0.8 * self.SWEEP_SPACING_M):
                 last_sweep = await self._sweep_facing(math.atan2(goal_xy[1] - pose.y_m, goal_xy[0] - pose.x_m))
+            await self._snap_to_lattice()
             plan, goal_xy = await self._plan_any([goal_xy] + [g for g in goals if g != goal_xy], goal_yaw_rad)
             if not plan.ok:
                 no_path += 1
+                pose = self.d.pose()
+                log.warning("no_path", x_m=round(pose.x_m, 3), y_m=round(pose.y_m, 3),
+                            yaw_deg=round(math.degrees(pose.yaw_rad), 1), goal=goal_xy, reason=plan.reason)
                 self.d.set_fault("planning", f"no path: {plan.reason}")
                 self.d.clear_fault("planning")
                 self.state("safe_stop", f"no path: {plan.reason}")
                 self.result.safe_stops.append((self.elapsed_s(), f"no path: {plan.reason}"))
-                if no_path > self.MAX_NO_PATH_RECOVERIES or not await self._back_up(trail):
+                if no_path > self.MAX_NO_PATH_RECOVERIES:
+                    raise MissionAborted(f"no path to {goal_xy}: {plan.reason}")
+                if (pose.x_m, pose.y_m) not in looked_again:
+                    # A second look from here first: the map keeps the nearest view of each
+                    # cell, so a mark one sweep made from noise goes when the next sees ground.
+                    looked_again.add((pose.x_m, pose.y_m))
+                    last_sweep = await self._sweep_facing(math.atan2(goal_xy[1] - pose.y_m, goal_xy[0] - pose.x_m))
+                    continue
+                if await self._approach(goal_xy, last_sweep, trail):
+                    pose = self.d.pose()
+                    last_sweep = await self._sweep_facing(math.atan2(goal_xy[1] - pose.y_m, goal_xy[0] - pose.x_m))
+                    continue
+                if not await self._back_up(trail):
                     raise MissionAborted(f"no path to {goal_xy}: {plan.reason}")
                 pose = self.d.pose()
                 last_sweep = await self._sweep_facing(math.atan2(goal_xy[1] - pose.y_m, goal_xy[0] - pose.x_m))
@@ -327,6 +371,44 @@ class Mission:
                 pose = self.d.pose()
                 if math.hypot(goal_xy[0] - pose.x_m, goal_xy[1] - pose.y_m) < 0.15:
                     return goal_xy
+
+    async def _approach(self, goal_xy: tuple[float, float], last_sweep: tuple[float, float, float] | None,
+                        trail: list[tuple[float, float]]) -> bool:
+        """Drive up to ``APPROACH_M`` toward the goal over ground the map has free, for a nearer look.
+
+        A low sensor sees the ground ever more obliquely with range (thesis 4.3), so what
+        blocks the way a few metres off may be a crater seen too far away, or no crater at all;
+        the map keeps the nearest view of each cell, and a sweep from closer settles it.
+        Candidates: points ahead toward the goal, straight or to either side, nearest to
+        the goal first; the first with a short plan of at most one turn is driven. False when
+        none has one (or the rover stands next to the goal already).
+        """
+        pose = self.d.pose()
+        dx, dy = goal_xy[0] - pose.x_m, goal_xy[1] - pose.y_m
+        dist = math.hypot(dx, dy)
+        if dist < 2.0 * self.APPROACH_STEP_M:
+            return False
+        ux, uy = dx / dist, dy / dist
+        a = self.cfg.arena
+        edge = _turn_clearance_m(self.cfg)
+        candidates: list[tuple[float, float]] = []
+        for ahead in (self.APPROACH_M, 0.7 * self.APPROACH_M, 0.4 * self.APPROACH_M):
+            for side in (0.0, self.APPROACH_STEP_M, -self.APPROACH_STEP_M):
+                x = pose.x_m + ahead * ux - side * uy
+                y = pose.y_m + ahead * uy + side * ux
+                # Only where the rover could turn: the Forward Grid keeps half the width clear
+                # around a path, not the half-length in front of its end, and an approach ends
+                # facing what blocks the way.
+                if edge <= x <= a.length_m - edge and edge <= y <= a.width_m - edge and self.d.can_turn_at(x, y):
+                    candidates.append((x, y))
+        candidates.sort(key=lambda p: math.hypot(goal_xy[0] - p[0], goal_xy[1] - p[1]))
+        for point in candidates:
+            plan = await self.d.plan(point, None)
+            if plan.ok and plan.turns <= 1 and plan.length_m <= 1.5 * self.APPROACH_M:
+                self.state("approach", f"to ({point[0]:.2f}, {point[1]:.2f}) for a nearer look")
+                await self._follow(plan, True, last_sweep, trail)
+                return True
+        return False
 
     async def _back_up(self, trail: list[tuple[float, float]]) -> bool:
         """Reverse to the nearest place where the rover can turn; False if there is none.
