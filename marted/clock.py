@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import selectors
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -163,14 +164,26 @@ async def sleep_until(clock: Clock, deadline_s: float) -> None:
     await asyncio.sleep(max(0.0, delay_s))
 
 
+REALTIME_SWITCH_INTERVAL_S = 0.0005
+
+
 def run(coro, *, virtual: bool, start_s: float = 0.0, real_io_grace_s: float = 0.0):  # type: ignore[no-untyped-def]
     """Run ``coro`` to completion on a virtual-time or a real-time loop.
 
     ``real_io_grace_s``: before each virtual jump, how long to wait for real I/O from peers in
     other threads (driver reader threads); 0 when everything lives on the loop.
     """
+    # On the wall clock: select(2) takes its timeout in microseconds, epoll(7) (the default) in
+    # whole milliseconds rounded up, which would wake every timed task up to 1 ms late. The
+    # daemon watches a handful of descriptors, far below select's limit.
     loop: asyncio.AbstractEventLoop = (VirtualTimeLoop(start_s, real_io_grace_s) if virtual
-                                       else asyncio.new_event_loop())
+                                       else asyncio.SelectorEventLoop(selectors.SelectSelector()))
+    switch_s = sys.getswitchinterval()
+    if not virtual:
+        # The loop thread shares the GIL with the executor's workers (detection, planning): a
+        # worker in pure Python keeps it for a whole switch interval (5 ms by default) before
+        # the 16 ms task's wake-up gets it back. A shorter interval bounds that wait.
+        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     try:
         return loop.run_until_complete(coro)
     finally:
@@ -179,3 +192,4 @@ def run(coro, *, virtual: bool, start_s: float = 0.0, real_io_grace_s: float = 0
             loop.run_until_complete(loop.shutdown_default_executor())
         finally:
             loop.close()
+            sys.setswitchinterval(switch_s)

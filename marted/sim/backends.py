@@ -34,7 +34,7 @@ from __future__ import annotations
 import asyncio
 import math
 
-from marted.clock import Clock, sleep_until
+from marted.clock import Clock, VirtualTimeLoop, sleep_until
 from marted.config import Config
 from marted.hal import DeviceDetached, DeviceError, DeviceTimeout
 from marted.messages import DriveCommand, GimbalState, ImuSample, LidarScan, WheelOdometry
@@ -188,8 +188,17 @@ class SimLidar:
             break
         R, p = rig.sensor_pose_at(t_k)
         g_roll, g_pitch = rig.servos.angles_at(t_k)
-        ranges, codes = simulate_scan(rig.world, R, p, rig.lidar_rng, self._lidar_cfg, self.first_step,
-                                      self.last_step)
+        loop = asyncio.get_running_loop()
+        if isinstance(loop, VirtualTimeLoop):
+            ranges, codes = simulate_scan(rig.world, R, p, rig.lidar_rng, self._lidar_cfg, self.first_step,
+                                          self.last_step)
+        else:
+            # On the wall clock the ray cast (about 0.7 ms, a nogil kernel) runs beside the loop,
+            # as the real sensor measures beside the daemon: on the loop it would delay the 16 ms
+            # attitude task that shares the loop with this simulated device.
+            ranges, codes = await loop.run_in_executor(
+                None, simulate_scan, rig.world, R, p, rig.lidar_rng, self._lidar_cfg, self.first_step,
+                self.last_step)
         self.scans += 1
         device_t_ms = (round(t_k * 1000.0) + rig.lidar_clock_offset_ms) & 0xFFFFFF
         return LidarScan(

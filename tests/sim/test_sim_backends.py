@@ -76,6 +76,36 @@ def test_imu_every_16_ms_with_device_timestamps_none_dropped_for_a_slow_reader()
     assert acc[:, 2].mean() == pytest.approx(-1.0, abs=1e-4)  # still and flat
 
 
+def test_lidar_on_the_wall_clock_scans_beside_the_loop_at_25_ms() -> None:
+    # Real time: the ray cast runs in the executor while the loop stays free for other tasks.
+    cfg = config()
+    ticks: list[float] = []
+
+    async def main() -> list[Any]:
+        dev = await devices(cfg)
+
+        async def ticker() -> None:
+            while True:
+                ticks.append(asyncio.get_running_loop().time())
+                await asyncio.sleep(0.002)
+
+        task = asyncio.create_task(ticker())
+        try:
+            scans = [await dev.lidar.scan() for _ in range(8)]
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            await stop(dev)
+        return scans
+
+    scans = run(main(), virtual=False)
+    steps = np.diff([s.t_s for s in scans])
+    assert np.all(np.isclose(steps % 0.025, 0.0, atol=1e-9) | np.isclose(steps % 0.025, 0.025, atol=1e-9))
+    assert np.all(steps > 0)
+    assert all(s.ranges_m.shape == (1081,) and np.isfinite(s.ranges_m).any() for s in scans)
+    assert len(ticks) >= 40  # the loop ran other work all along (about 100 ticks in 0.2 s)
+
+
 def test_lidar_scans_every_25_ms_with_gimbal_angles_at_their_timestamps() -> None:
     cfg = config()
 

@@ -89,3 +89,18 @@ def test_virtual_loop_still_serves_real_sockets() -> None:
 
     assert run(main(), virtual=True) == b"PING\n"
     assert isinstance(VirtualTimeLoop(), asyncio.AbstractEventLoop)
+
+
+def test_real_time_run_shortens_the_switch_interval_and_restores_it() -> None:
+    import sys
+
+    from marted import clock as clock_module
+
+    before = sys.getswitchinterval()
+
+    async def inside() -> float:
+        return sys.getswitchinterval()
+
+    assert clock_module.run(inside(), virtual=False) == clock_module.REALTIME_SWITCH_INTERVAL_S
+    assert sys.getswitchinterval() == before
+    assert clock_module.run(inside(), virtual=True) == before  # virtual time needs no bound
