@@ -23,6 +23,7 @@ from marted.clock import LoopClock
 from marted.config import Config
 from marted.daemon import Daemon
 from marted.hal import open_devices
+from marted.io.grid import write_grid
 from marted.messages import Cell
 from marted.mission import Mission, MissionResult
 from marted.sim.rig import SimRig
@@ -183,3 +184,5 @@ def write_outputs(outcome: SimOutcome, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "summary.json").write_text(json.dumps(outcome.summary, indent=2) + "\n", encoding="utf-8")
     render_map(outcome, out_dir / "map.png")
+    # The map the rover built, in the format ``marted plan --map`` reads (ROS map_server + classes).
+    write_grid(out_dir / "grid.yaml", outcome.daemon.grid)

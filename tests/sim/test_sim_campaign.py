@@ -1,0 +1,38 @@
+"""``marted sim --runs K [--jobs N]``: a seeded campaign, in one process or side by side."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from marted.cli import main as cli_main
+
+
+def _campaign(tmp_path: Path, name: str, jobs: int, capsys: pytest.CaptureFixture[str]) -> dict[str, object]:
+    out = tmp_path / name
+    code = cli_main(["sim", "--config", "configs/sim.toml", "--seed", "3", "--runs", "2", "--jobs", str(jobs),
+                     "--duration-s", "45", "--out", str(out)])
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    written = json.loads((out / "campaign.json").read_text())
+    assert printed == written
+    assert code == (0 if written["failures"] == 0 else 1)
+    for seed in (3, 4):
+        summary = json.loads((out / f"seed{seed:04d}" / "summary.json").read_text())
+        assert summary["seed"] == seed and (out / f"seed{seed:04d}" / "grid.yaml").exists()
+    return written
+
+
+def test_campaign_side_by_side_equals_one_by_one(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    one = _campaign(tmp_path, "one", 1, capsys)
+    two = _campaign(tmp_path, "two", 2, capsys)
+    assert one["runs"] == 2
+    # Virtual time and seeded noise: the same missions whatever runs them (wall time aside).
+    assert {k: v for k, v in one.items() if k != "wall_s_total"} == {k: v for k, v in two.items()
+                                                                       if k != "wall_s_total"}
+
+
+def test_campaign_rejects_zero_jobs(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli_main(["sim", "--config", "configs/sim.toml", "--runs", "2", "--jobs", "0"]) == 2
+    assert "--runs and --jobs must be >= 1 (got 2, 0)" in capsys.readouterr().err
