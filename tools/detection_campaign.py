@@ -12,9 +12,9 @@ in the table it prints how far below the undisturbed ground any return in the cr
 few millimetres means the crater was hidden behind its rim, not overlooked. The mission scenes
 (:func:`marted.bench.cases_perception.mission_scene`) are sweeps as the daemon takes them in a
 mission: whole generated worlds, the rover pitched and rolled on the terrain anywhere in the
-start and obstacle zones, the gimbal reaching the sweep offsets as the daemon's 100 ms gimbal
-task and the servo deadband let it (about a quarter of the configured scan lines); they count
-false obstacles and false CONCAVE cells in the grid. Sweeps captured from full simulated
+start and obstacle zones, the gimbal reaching the sweep offsets as the daemon sends them (one
+per scan) and the servo deadband and slew let it; they count false obstacles and false CONCAVE
+cells in the grid. Sweeps captured from full simulated
 missions are scored by tests/unit/perception/test_perception_daemon_sweeps.py.
 Everything runs with the shipped default configuration (``Config()``).
 """

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from marted.bench import BenchCase
 
@@ -61,6 +62,71 @@ def _realtime_lateness() -> Callable[[], list[float]]:
     return run
 
 
+if TYPE_CHECKING:
+    from marted.messages import OccupancyGrid, Waypoint
+
+    Query = tuple[OccupancyGrid, Waypoint, tuple[float, float], float | None]
+
+
+def _mission_plan_queries() -> list[Query]:
+    """Every planning query of a seeded 300 s simulated mission, in order, with its grid."""
+    from marted import clock
+    from marted.config import load
+    from marted.planning.replan import Replanner
+    from marted.simrun import run_mission
+
+    queries: list[Query] = []
+    original = Replanner.plan
+
+    def recording(self: Replanner, grid: OccupancyGrid, start: Waypoint, goal_xy: tuple[float, float],
+                  goal_yaw_rad: float | None = None) -> object:
+        queries.append((grid, start, goal_xy, goal_yaw_rad))
+        return original(self, grid, start, goal_xy, goal_yaw_rad)
+
+    config = load("configs/sim.toml").with_updates(sim={"seed": 1}, mission={"duration_s": 300.0})
+    Replanner.plan = recording  # type: ignore[assignment]
+    try:
+        clock.run(run_mission(config), virtual=True)
+    finally:
+        Replanner.plan = original  # type: ignore[method-assign]
+    return queries
+
+
+def _mission_plans(replan: bool) -> Callable[[], Callable[[], object]]:
+    """One planning query of a real mission per call, in mission order: through one Replanner
+    (as the daemon plans) or from scratch; the two medians compare replanning on the stream a
+    mission really produces (most sweeps change cells away from the path)."""
+    def setup() -> Callable[[], object]:
+        from marted.config import load
+        from marted.planning.planner import Planner, PlanningError, warm_up
+        from marted.planning.replan import Replanner
+
+        warm_up()
+        queries = _mission_plan_queries()
+        config = load("configs/sim.toml")
+
+        def fresh() -> Planner | Replanner:
+            return Replanner(config.rover, config.planning) if replan else Planner(config.rover, config.planning)
+
+        planner = [fresh()]
+        position = [0]
+
+        def call() -> object:
+            if position[0] == len(queries):
+                position[0] = 0  # the stream again, from a fresh replanner
+                planner[0] = fresh()
+            grid, start, goal, yaw = queries[position[0]]
+            position[0] += 1
+            try:
+                return planner[0].plan(grid, start, goal, yaw)
+            except PlanningError as err:
+                return err
+
+        return call
+
+    return setup
+
+
 CASES = [
     BenchCase("mission.sim_120s_wall", "s", _mission_120s(False), repeats=3,
               note="a 120 s simulated mission, no recording (CPU of the daemon and the simulator)"),
@@ -68,6 +134,10 @@ CASES = [
               note="the same with the MCAP flight recording: the ratio is the recording overhead"),
     BenchCase("mission.sim_10min_wall", "s", _mission_10min, repeats=3, goal=30.0,
               note="one 10-minute simulated mission in virtual time (issue 8 goal: <= 30 s)"),
+    BenchCase("mission.plans_scratch", "ms", _mission_plans(False), repeats=200,
+              note="every planning query of a 300 s mission (seed 1), each from scratch"),
+    BenchCase("mission.plans_replan", "ms", _mission_plans(True), repeats=200,
+              note="the same queries in order through one Replanner (the daemon's way); compare the medians"),
     BenchCase("mission.realtime_attitude_lateness", "ms", _realtime_lateness, samples=True, goal=2.0,
               note="16 ms attitude task lateness, 40 s real-time run with sweep, detection, planning (p99 goal 2 ms)"),
 ]

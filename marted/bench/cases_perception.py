@@ -138,38 +138,39 @@ def gimbal_pitch_schedule(config: Config, offsets_rad: np.ndarray, roll_est_rad:
                           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(roll, pitch) gimbal angles the servos actually hold at each scan of a daemon sweep.
 
-    :meth:`marted.daemon.Daemon.sweep` sets a new offset every scan period (25 ms), but the
-    gimbal task sends the SASS command to the servos only every ``tasks.gimbal_period_ms``
-    (100 ms), and a servo ignores a change inside its deadband: of the configured offsets only
-    about every fourth is reached, each held for four scans, and the last ones not at all. The
-    sweep then has a quarter of the configured scan lines, 15-20 cm apart on the ground at
-    2.5-4 m instead of 4 cm. Timeline as the daemon runs it: the first offset, 0.3 s to settle,
-    then one offset per scan period from the first scan on; the gimbal task's phase and the
-    scans' phase are random (``rng``). The servo model is the simulator's
-    (:class:`marted.sim.servo_model.ServoModel`: constant slew rate, deadband).
+    As :meth:`marted.daemon.Daemon.sweep` runs it: the first offset, 0.3 s to settle, then one
+    offset per scan period (25 ms) sent to the servos at once, and ``SWEEP_TAIL_SCANS`` more
+    scans at the last offset while the servos catch up; the scans' phase is random (``rng``).
+    The servo model is the simulator's (:class:`marted.sim.servo_model.GimbalServos`: constant
+    slew rate, deadband), so steps below the deadband far out are not taken and the servos
+    trail the large steps near the rover. (Sent only by the 100 ms gimbal task, as an earlier
+    daemon did, a quarter of the offsets were reached; sweeps then had scan lines 15-20 cm
+    apart far out, which hidden-ground cues read as crater shadows.)
     """
     from marted.attitude.sass import solve
+    from marted.daemon import SWEEP_TAIL_SCANS
     from marted.sim.servo_model import GimbalServos
 
     scan_s = 0.025
-    tick_s = config.tasks.gimbal_period_ms / 1000.0
     settle_s = 0.3
     servos = GimbalServos(config.gimbal, 0.0)
-    first_scan_s = settle_s + float(rng.uniform(0.0, scan_s))
-    scan_t = first_scan_s + scan_s * np.arange(offsets_rad.size)
-    t = float(rng.uniform(0.0, tick_s))
-    rolls, pitches = np.empty(offsets_rad.size), np.empty(offsets_rad.size)
+    g_roll, g_pitch = solve(roll_est_rad, pitch_est_rad, 0.0, float(offsets_rad[0]))
+    servos.command(0.0, g_roll, g_pitch)
+    n = offsets_rad.size + SWEEP_TAIL_SCANS
+    scan_t = settle_s + float(rng.uniform(0.0, scan_s)) + scan_s * np.arange(n)
+    command_t = settle_s + scan_s * np.arange(offsets_rad.size)
+    rolls, pitches = np.empty(n), np.empty(n)
     k = 0
-    while k < offsets_rad.size:
-        # Scans up to the next gimbal tick see the servo as the last command left it.
-        while k < offsets_rad.size and scan_t[k] < t:
+    for t, offset in zip(command_t, offsets_rad, strict=True):
+        # Scans before this command see the servos as the previous one left them.
+        while k < n and scan_t[k] < t:
             rolls[k], pitches[k] = servos.angles_at(float(scan_t[k]))
             k += 1
-        step = int(np.floor((t - settle_s) / scan_s)) if t >= settle_s else -1
-        offset = float(offsets_rad[min(max(step, 0), offsets_rad.size - 1)])
-        g_roll, g_pitch = solve(roll_est_rad, pitch_est_rad, 0.0, offset)
-        servos.command(t, g_roll, g_pitch)
-        t += tick_s
+        g_roll, g_pitch = solve(roll_est_rad, pitch_est_rad, 0.0, float(offset))
+        servos.command(float(t), g_roll, g_pitch)
+    while k < n:
+        rolls[k], pitches[k] = servos.angles_at(float(scan_t[k]))
+        k += 1
     return rolls, pitches
 
 

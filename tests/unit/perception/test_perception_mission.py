@@ -25,6 +25,7 @@ from marted.bench.cases_perception import (
     mission_scene,
 )
 from marted.config import Config
+from marted.daemon import SWEEP_TAIL_SCANS
 from marted.perception.detect import detect_sweep
 from marted.perception.grid import arena_grid, mark_detection
 
@@ -39,7 +40,7 @@ def scenes() -> list[Scene]:
 def test_mission_scene_is_what_the_daemon_flies(scenes: list[Scene]) -> None:
     s = scenes[0]
     assert s.config.perception == Config().perception
-    assert s.sweep.scans == Config().sass.sweep_scans
+    assert s.sweep.scans == Config().sass.sweep_scans + SWEEP_TAIL_SCANS  # the servos catch up at the end
     # Pitched and rolled on the terrain: the sensor heights differ from the flat-ground mount.
     heights = [sc.sweep.positions_m[:, 2].mean() for sc in scenes]
     assert max(heights) - min(heights) > 0.005
