@@ -87,9 +87,14 @@ def check_against_source(scan: LidarScan, sent_mm: npt.NDArray[np.uint32]) -> No
 
 
 def source_ms(emulator: ScipEmulator, device_t_ms: int) -> int:
-    """The source time of a scan from its 24-bit stamp (the tests run far from a second wrap)."""
-    return device_t_ms - emulator.counter_start_ms if device_t_ms >= emulator.counter_start_ms \
-        else device_t_ms + TIMESTAMP_MODULUS - emulator.counter_start_ms
+    """The source time of a scan from its 24-bit stamp: the one congruent to it nearest to now.
+
+    The source times are the loop's monotonic milliseconds, which pass 2^24 (4.66 h of uptime)
+    and more on a machine that has been up a while, so the stamp alone fixes them only modulo 2^24.
+    """
+    base = (device_t_ms - emulator.counter_start_ms) % TIMESTAMP_MODULUS
+    now_ms = math.floor(emulator.clock.now_s() * 1000.0)
+    return base + round((now_ms - base) / TIMESTAMP_MODULUS) * TIMESTAMP_MODULUS
 
 
 async def scans_until(lidar: HokuyoLidar, n: int, timeout_s: float = 5.0) -> list[LidarScan]:
