@@ -3,44 +3,14 @@ change (cells blocked, freed, dearer, cheaper) and start move, valid paths, real
 
 from __future__ import annotations
 
-import heapq
 import itertools
-import math
 
 import numpy as np
 import pytest
+from lattice_reference import dijkstra
 
 from marted.planning.astar import DIAGONAL, DX, DY, STRAIGHT, TURN_BOUND, displacement_class
 from marted.planning.dstar import DStarLite
-
-
-def reference(fwd, turn, cs, cd, turn_cost, start, goal):
-    """Plain Dijkstra over the lattice, written independently of the kernels."""
-    rows, cols = fwd.shape
-    dist = {start: 0}
-    heap = [(0, start)]
-    done = set()
-    while heap:
-        d, (r, c, h) = heapq.heappop(heap)
-        if (r, c, h) in done:
-            continue
-        done.add((r, c, h))
-        if (r, c) == goal[:2] and (goal[2] < 0 or h == goal[2]):
-            return d
-        succ = []
-        nr, nc = r + int(DY[h]), c + int(DX[h])
-        if 0 <= nr < rows and 0 <= nc < cols and fwd[nr, nc]:
-            if h % 2 == 0:
-                succ.append(((nr, nc, h), int(cs[nr, nc])))
-            elif fwd[r, nc] and fwd[nr, c]:
-                succ.append(((nr, nc, h), int(cd[nr, nc])))
-        if turn[r, c]:
-            succ += [((r, c, (h + 1) % 8), turn_cost), ((r, c, (h + 7) % 8), turn_cost)]
-        for state, w in succ:
-            if d + w < dist.get(state, math.inf):
-                dist[state] = d + w
-                heapq.heappush(heap, (d + w, state))
-    return -1
 
 
 def path_cost(fwd, turn, cs, cd, turn_cost, states, cols):
@@ -98,7 +68,7 @@ def test_equals_exhaustive_search_while_the_maps_change_and_the_start_moves():
         goal = (rows - 1, cols - 1, int(rng.integers(-1, 8)))
         dstar = DStarLite((rows, cols), goal, turn_cost)
         for _ in range(8):
-            ref = reference(fwd, turn, cs, cd, turn_cost, start, goal)
+            ref = dijkstra(fwd, turn, cs, cd, turn_cost, start, goal)
             maps = (fwd.view(np.uint8).copy(), turn.view(np.uint8).copy(), cs.copy(), cd.copy())
             cost, _, states = dstar.plan(*maps, start)
             steps += 1

@@ -2,50 +2,21 @@
 
 from __future__ import annotations
 
-import heapq
 import math
 
 import numpy as np
 import pytest
+from lattice_reference import dijkstra
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid, Waypoint
-from marted.planning.astar import DIAGONAL, DX, DY, STRAIGHT, HeuristicMemory, SearchWorkspace, run_search
+from marted.planning.astar import DIAGONAL, STRAIGHT, HeuristicMemory, SearchWorkspace, run_search
 from marted.planning.layout import random_rmc_layout
 from marted.planning.planner import Planner, PlanningError
 from marted.planning.replan import Replanner
 
 ROVER = RoverConfig()
 PLANNING = PlanningConfig()
-
-
-def reference_cost(fwd, turn, cs, cd, turn_cost, start, goal):
-    """Plain Dijkstra over the lattice (independent of the kernels)."""
-    rows, cols = fwd.shape
-    dist = {start: 0}
-    heap = [(0, start)]
-    done = set()
-    while heap:
-        d, (r, c, h) = heapq.heappop(heap)
-        if (r, c, h) in done:
-            continue
-        done.add((r, c, h))
-        if (r, c) == goal[:2] and (goal[2] < 0 or h == goal[2]):
-            return d
-        succ = []
-        nr, nc = r + int(DY[h]), c + int(DX[h])
-        if 0 <= nr < rows and 0 <= nc < cols and fwd[nr, nc]:
-            if h % 2 == 0:
-                succ.append(((nr, nc, h), int(cs[nr, nc])))
-            elif fwd[r, nc] and fwd[nr, c]:
-                succ.append(((nr, nc, h), int(cd[nr, nc])))
-        if turn[r, c]:
-            succ += [((r, c, (h + 1) % 8), turn_cost), ((r, c, (h + 7) % 8), turn_cost)]
-        for state, w in succ:
-            if d + w < dist.get(state, math.inf):
-                dist[state] = d + w
-                heapq.heappush(heap, (d + w, state))
-    return -1
 
 
 def test_learned_heuristic_stays_optimal_while_cells_get_blocked_and_the_start_moves():
@@ -66,7 +37,7 @@ def test_learned_heuristic_stays_optimal_while_cells_get_blocked_and_the_start_m
         memory = HeuristicMemory((rows, cols), goal)
         for _ in range(8):
             u8 = fwd.view(np.uint8), turn.view(np.uint8)
-            ref = reference_cost(fwd, turn, cs, cd, turn_cost, start, goal)
+            ref = dijkstra(fwd, turn, cs, cd, turn_cost, start, goal)
             cost, expansions, states = run_search(ws, *u8, cs, cd, turn_cost, start, goal, memory=memory)
             plain, plain_exp, _ = run_search(fresh_ws, *u8, cs, cd, turn_cost, start, goal)
             assert cost == ref == plain, (steps, start, goal)
