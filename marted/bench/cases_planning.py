@@ -170,16 +170,22 @@ def _moving(incremental: bool) -> Callable[[], Callable[[], object]]:
         rover, planning = RoverConfig(), PlanningConfig()
         stream = _moving_sweeps()
         planner: Planner | Replanner = Replanner(rover, planning) if incremental else Planner(rover, planning)
-        planner.plan(stream[0][0], stream[0][1], GOAL)
-        it = itertools.cycle(stream[1:])
-
-        def call() -> object:
-            grid, start = next(it)
-            return planner.plan(grid, start, GOAL)
-
-        return call
+        return _replay_stream(planner, stream)
 
     return setup
+
+
+def _replay_stream(planner: Planner | Replanner | DStarPlanner,
+                   stream: list[tuple[OccupancyGrid, Waypoint]]) -> Callable[[], object]:
+    """Plan the first grid of ``stream`` untimed, then one grid (and start) per timed call."""
+    planner.plan(stream[0][0], stream[0][1], GOAL)
+    it = itertools.cycle(stream[1:])
+
+    def call() -> object:
+        grid, start = next(it)
+        return planner.plan(grid, start, GOAL)
+
+    return call
 
 
 class DStarPlanner:
@@ -232,15 +238,7 @@ def _dstar(moving: bool) -> Callable[[], Callable[[], object]]:
         planner = DStarPlanner(rover, planning)
         for grid, start in stream[:3]:  # compiles the kernels, then starts the stream afresh
             planner.plan(grid, start, GOAL)
-        planner = DStarPlanner(rover, planning)
-        planner.plan(stream[0][0], stream[0][1], GOAL)
-        it = itertools.cycle(stream[1:])
-
-        def call() -> object:
-            grid, start = next(it)
-            return planner.plan(grid, start, GOAL)
-
-        return call
+        return _replay_stream(DStarPlanner(rover, planning), stream)
 
     return setup
 

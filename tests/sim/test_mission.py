@@ -9,17 +9,13 @@ from __future__ import annotations
 
 import asyncio
 import math
-from dataclasses import replace
 
 import pytest
 
 from marted import clock
 from marted.config import Box, Config, load
-from marted.control import wrap_pi
 from marted.daemon import Daemon
-from marted.hal import open_devices
-from marted.messages import Cell
-from marted.mission import Mission, dig_candidates, dump_candidates
+from marted.mission import dig_candidates, dump_candidates
 from marted.sim.rig import SimRig
 from marted.simrun import SimOutcome, run_mission
 
@@ -100,54 +96,6 @@ def test_no_path_is_a_safe_stop_with_the_reason() -> None:
     assert out.mission.cycles == 0
     assert out.mission.ended.startswith("aborted: no path")
     assert "no path" in _reasons(out)
-
-
-def test_back_up_reverses_to_a_place_to_turn_without_turning() -> None:
-    # The daemon on the simulated rover (no rocks or craters), driven to a known spot facing
-    # the obstacle area; a rock block 0.55 m ahead is put into its map, inside the Turn Grid's
-    # reach (0.59 m) but clear of the Forward Grid: the rover cannot turn there. Backing up
-    # must take it straight back, still facing +x, to a place it can turn, without contact.
-    config = _config(7, sim={"terrain": {"rocks": 0, "craters": 0}})
-
-    async def scenario() -> tuple[bool, bool, bool, float, float, float, int]:
-        loop = asyncio.get_running_loop()
-        clk = clock.LoopClock(loop)
-        rig = SimRig.from_config(config, clk)
-        d = Daemon(config, open_devices(config, clk, rig), clk)
-        d.warm_up()
-        await d.start()
-        try:
-            m = Mission(d)
-            await d.zero_gyro()
-            assert (await d.localize(initial=True)).ok
-            p = d.pose()
-            await d.drive_leg((p.x_m, p.y_m), (1.1, 1.9))
-            await d.turn_to(0.0)
-            await d.localize(initial=False)
-            p = d.pose()
-            cells = d.base_grid.cells.copy()
-            r, c = d.base_grid.cell_of(p.x_m + 0.55 + 0.05, p.y_m)
-            cells[r - 1:r + 1, c - 1:c + 1] = Cell.CONVEX
-            d.grid = replace(d.base_grid, cells=cells)
-            before = rig.truth()
-            could_turn = d.can_turn_at(p.x_m, p.y_m)
-            moved = await m._back_up([])
-            after = d.pose()
-            truth = rig.truth()
-            return (could_turn, moved, d.can_turn_at(after.x_m, after.y_m), truth.x_m - before.x_m,
-                    truth.y_m - before.y_m, wrap_pi(truth.yaw_rad - before.yaw_rad), len(rig.collisions))
-        finally:
-            await d.stop()
-
-    could_turn, moved, can_turn_now, dx, dy, dyaw, collisions = clock.run(scenario(), virtual=True)
-    assert not could_turn
-    assert moved
-    assert can_turn_now
-    # Straight back: 0.1 m to leave the turn circle's reach, 0.1 m more for drift.
-    assert -0.35 < dx < -0.05
-    assert abs(dy) < 0.03
-    assert abs(dyaw) < math.radians(3.0)
-    assert collisions == 0
 
 
 def test_goal_candidates_stay_clear_of_the_walls_and_in_their_zones() -> None:

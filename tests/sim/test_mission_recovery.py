@@ -23,7 +23,8 @@ def _config() -> Config:
     return load("configs/sim.toml").with_updates(sim={"seed": 7, "terrain": {"rocks": 0, "craters": 0}})
 
 
-def _scenario(body: Callable[[Daemon, Mission, SimRig], Awaitable[Any]]) -> Any:
+def _scenario(body: Callable[[Daemon, Mission, SimRig], Awaitable[Any]],
+              start_xy: tuple[float, float] = (1.6, 1.9)) -> Any:
     config = _config()
 
     async def main() -> Any:
@@ -38,7 +39,7 @@ def _scenario(body: Callable[[Daemon, Mission, SimRig], Awaitable[Any]]) -> Any:
             await d.zero_gyro()
             assert (await d.localize(initial=True)).ok
             p = d.pose()
-            await d.drive_leg((p.x_m, p.y_m), (1.6, 1.9))
+            await d.drive_leg((p.x_m, p.y_m), start_xy)
             return await body(d, m, rig)
         finally:
             await d.stop()
@@ -52,6 +53,38 @@ def _block(d: Daemon, x0_m: float, x1_m: float, y0_m: float, y1_m: float) -> Non
     r1, c1 = d.grid.cell_of(x1_m, y1_m)
     cells[r0:r1 + 1, c0:c1 + 1] = Cell.CONVEX
     d.grid = replace(d.grid, cells=cells)
+
+
+def test_back_up_reverses_to_a_place_to_turn_without_turning() -> None:
+    # The rover driven to a known spot facing the obstacle area; a rock block 0.55 m ahead is
+    # put into its map, inside the Turn Grid's reach (0.59 m) but clear of the Forward Grid: the
+    # rover cannot turn there. Backing up must take it straight back, still facing +x, to a
+    # place it can turn, without contact.
+    async def body(d: Daemon, m: Mission, rig: SimRig) -> tuple[bool, bool, bool, float, float, float, int]:
+        await d.turn_to(0.0)
+        await d.localize(initial=False)
+        p = d.pose()
+        cells = d.base_grid.cells.copy()
+        r, c = d.base_grid.cell_of(p.x_m + 0.55 + 0.05, p.y_m)
+        cells[r - 1:r + 1, c - 1:c + 1] = Cell.CONVEX
+        d.grid = replace(d.base_grid, cells=cells)
+        before = rig.truth()
+        could_turn = d.can_turn_at(p.x_m, p.y_m)
+        moved = await m._back_up([])
+        after = d.pose()
+        truth = rig.truth()
+        return (could_turn, moved, d.can_turn_at(after.x_m, after.y_m), truth.x_m - before.x_m,
+                truth.y_m - before.y_m, wrap_pi(truth.yaw_rad - before.yaw_rad), len(rig.collisions))
+
+    could_turn, moved, can_turn_now, dx, dy, dyaw, collisions = _scenario(body, start_xy=(1.1, 1.9))
+    assert not could_turn
+    assert moved
+    assert can_turn_now
+    # Straight back: 0.1 m to leave the turn circle's reach, 0.1 m more for drift.
+    assert -0.35 < dx < -0.05
+    assert abs(dy) < 0.03
+    assert abs(dyaw) < math.radians(3.0)
+    assert collisions == 0
 
 
 def test_a_small_turn_brings_the_rover_back_onto_the_lattice_where_it_cannot_spin() -> None:
