@@ -26,6 +26,21 @@ the displacement in every cone that contained it before (the bound never drops) 
 changes it by at most one step, and the cost-to-go is an exact shortest-path distance, so the
 heuristic is consistent and the first goal state popped is optimal.
 The thesis used the Chebyshev distance, which is admissible but ignores turns.
+
+The turn bound cannot see that a rock on the straight line forces the rover out and back in
+(2 m of penalty per turn). A search that runs out of its quick budget (a detour round rocks, a
+boxed-in goal) therefore first computes the *turn field* ``T`` (:func:`turn_field`): the
+fewest 45 deg turns from every state to the goal over this very lattice (forward moves 0, a
+turn 1, the same Forward/Turn Grid and corner rules), by levels: the states that drive
+straight into the goal, then those one turn from the last level, each traced back along its
+ray. ``T`` is an exact shortest-path distance over the lattice's moves, at least the tabulated
+bound, so the distance bound plus the turn penalty times ``T`` is still consistent, and states
+it cannot route to the goal are never entered. It touches each reachable state once (about
+0.5 ms at 50 mm, what some 1 500 expansions cost) and cuts such searches by 5-30x.
+Measured and kept out: keeping ``T`` across sweeps for the replanner, exactly (a dynamic
+shortest-path update, Ramalingam and Reps 1996, re-solved 5 000-15 000 states for a rock on the
+path and cost more than a fresh field) or for a superset of the maps (admissible, but it cost
+more than it saved on replans that mostly expand a few hundred states).
 A replanner may pass a :class:`HeuristicMemory`: the heuristic is then the max of the above
 (with the distance bounds of earlier searches to the same goal) and the values learned by
 earlier searches (Adaptive A*); the max of consistent heuristics is consistent.
@@ -51,9 +66,15 @@ DX = np.array([1, 1, 0, -1, -1, -1, 0, 1], dtype=np.int64)
 DY = np.array([0, 1, 1, 1, 0, -1, -1, -1], dtype=np.int64)
 ANY_HEADING = -1
 CAPPED = -2  # search() cost when it stopped at max_expansions
-# The first, octile-only attempt of plan_search stops after this many expansions.
-QUICK_EXPANSIONS = 8192
+# The first attempt of plan_search (partial cost-to-go, tabulated turn bound) stops after
+# max(QUICK_EXPANSIONS, states // FIELD_STATES_PER_EXPANSION) expansions; the second computes
+# the turn field first. The field costs about what one expansion per 60 states does (0.5 ms,
+# some 1 500 expansions, for the 50 mm arena's 93 000 states): restarting once the first
+# attempt has spent about twice that bounds the loss either way (ski rental).
+QUICK_EXPANSIONS = 2048
+FIELD_STATES_PER_EXPANSION = 32
 UNREACHABLE = np.iinfo(np.int64).max // 4
+NO_ROUTE = 1 << 20  # a turn field's value where no lattice path reaches the goal
 _ZERO_CLASS = 16
 
 
@@ -120,70 +141,6 @@ def turn_bound_table() -> Int64Array:
 
 
 TURN_BOUND = turn_bound_table()
-
-
-@njit(cache=True, nogil=True)
-def _less(hf: Int64Array, hg: Int64Array, hs: Int64Array, i: int, j: int) -> bool:
-    if hf[i] != hf[j]:
-        return bool(hf[i] < hf[j])
-    if hg[i] != hg[j]:
-        return bool(hg[i] > hg[j])
-    return bool(hs[i] < hs[j])
-
-
-@njit(cache=True, nogil=True)
-def _swap(hf: Int64Array, hg: Int64Array, hs: Int64Array, i: int, j: int) -> None:
-    hf[i], hf[j] = hf[j], hf[i]
-    hg[i], hg[j] = hg[j], hg[i]
-    hs[i], hs[j] = hs[j], hs[i]
-
-
-@njit(cache=True, nogil=True)
-def _push(hf: Int64Array, hg: Int64Array, hs: Int64Array, n: int, f: int, g: int, s: int) -> int:
-    hf[n] = f
-    hg[n] = g
-    hs[n] = s
-    i = n
-    while i > 0:
-        p = (i - 1) >> 1
-        if _less(hf, hg, hs, i, p):
-            _swap(hf, hg, hs, i, p)
-            i = p
-        else:
-            break
-    return n + 1
-
-
-@njit(cache=True, nogil=True)
-def _pop(hf: Int64Array, hg: Int64Array, hs: Int64Array, n: int) -> int:
-    """Move the top entry to index n - 1 and restore the heap over [0, n - 1)."""
-    n -= 1
-    _swap(hf, hg, hs, 0, n)
-    i = 0
-    while True:
-        a = 2 * i + 1
-        if a >= n:
-            break
-        b = a + 1
-        m = a
-        if b < n and _less(hf, hg, hs, b, a):
-            m = b
-        if _less(hf, hg, hs, m, i):
-            _swap(hf, hg, hs, i, m)
-            i = m
-        else:
-            break
-    return n
-
-
-@njit(cache=True, nogil=True)
-def _heuristic(r: int, c: int, h: int, gr: int, gc: int, ge: int, turn_cost: int,
-               table: Int64Array, dist_lb: Int64Array, learned: Int64Array, s: int) -> int:
-    cls = displacement_class(gc - c, gr - r)
-    base = dist_lb[r, c] + turn_cost * table[h, cls, ge]
-    # The max of two consistent heuristics is consistent (Adaptive A*: ``learned`` holds
-    # g(goal) - g(s) from earlier searches to this goal, 0 where nothing was learned).
-    return int(max(base, learned[s]))
 
 
 @njit(cache=True, nogil=True)
@@ -273,13 +230,48 @@ def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64
     mask = (1 << shift) - 1
     dist = np.full((rows, cols), -1, dtype=np.int64)
     tent = np.full((rows, cols), UNREACHABLE, dtype=np.int64)
-    heap = np.empty(1024, dtype=np.int64)
+    # Each settled cell pushes at most 8 entries: room for all (np.empty touches nothing).
+    # Inner functions, not the module's heap functions: numba inlines them, while calls
+    # taking arrays pay reference counting on every call.
+    heap = np.empty(8 * rows * cols + 8, dtype=np.int64)
+
+    def push(n: int, key: int) -> int:
+        heap[n] = key
+        i = n
+        while i > 0:
+            p = (i - 1) >> 1
+            if heap[i] < heap[p]:
+                heap[i], heap[p] = heap[p], heap[i]
+                i = p
+            else:
+                break
+        return n + 1
+
+    def pop(n: int) -> int:  # moves the smallest key to heap[n - 1]
+        n -= 1
+        heap[0], heap[n] = heap[n], heap[0]
+        i = 0
+        while True:
+            a = 2 * i + 1
+            if a >= n:
+                break
+            m = a
+            if a + 1 < n and heap[a + 1] < heap[a]:
+                m = a + 1
+            if heap[m] < heap[i]:
+                heap[i], heap[m] = heap[m], heap[i]
+                i = m
+            else:
+                break
+        return n
+
     tent[gr, gc] = 0
-    n = cell_heap_push(heap, 0, gr * cols + gc)  # key = cost << shift | cell
+    n = push(0, gr * cols + gc)  # key = cost << shift | cell
     floor = 0
     settled = 0
     while n > 0:
-        key, n = cell_heap_pop(heap, n)
+        n = pop(n)
+        key = heap[n]
         cell = key & mask
         d = key >> shift
         r = cell // cols
@@ -291,8 +283,6 @@ def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64
         settled += 1
         if (r == sr and c == sc) or settled == budget:
             return dist, floor, False
-        if n + 8 > heap.shape[0]:
-            heap = _grow(heap)
         # Predecessors a of this cell b: the move a -> b costs b's step cost.
         for k in range(8):
             ar = r - DY[k]
@@ -307,8 +297,96 @@ def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64
                 nd = d + cost_straight[r, c]
             if nd < tent[ar, ac]:
                 tent[ar, ac] = nd
-                n = cell_heap_push(heap, n, (nd << shift) | (ar * cols + ac))
+                n = push(n, (nd << shift) | (ar * cols + ac))
     return dist, floor, True
+
+
+def pad(a: UInt8Array) -> UInt8Array:
+    """The map with one blocked cell all round, flattened (the turn field's layout: state
+    ``pcell * 8 + h`` with ``pcell = (row + 1) * (cols + 2) + col + 1``, so no move needs a
+    bounds check)."""
+    out = np.zeros((a.shape[0] + 2, a.shape[1] + 2), dtype=np.uint8)
+    out[1:-1, 1:-1] = a
+    return out.reshape(-1)
+
+
+# The kernel defines its move test as an inner function: numba inlines those, while a call to
+# a separate jitted function taking arrays pays reference counting on every call (measured:
+# a 4x slower field).
+
+
+@njit(cache=True, nogil=True)
+def _offsets(width: int) -> tuple[Int64Array, Int64Array, Int64Array]:
+    """Per heading: the padded-cell step, its column part and its row part."""
+    off = np.empty(8, dtype=np.int64)
+    side = np.empty(8, dtype=np.int64)
+    up = np.empty(8, dtype=np.int64)
+    for h in range(8):
+        off[h] = DY[h] * width + DX[h]
+        side[h] = DX[h]
+        up[h] = DY[h] * width
+    return off, side, up
+
+
+@njit(cache=True, nogil=True)
+def turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, goal_cell: int, gh: int) -> Int32Array:
+    """The fewest turns ``T`` (see the module notes) over the padded maps (:func:`pad`,
+    ``width`` = cols + 2) to the goal at padded cell ``goal_cell`` and heading ``gh`` (-1: any
+    heading); :data:`NO_ROUTE` where no lattice path reaches it."""
+    off, side, up = _offsets(width)
+
+    def forward_ok(q: int, h: int) -> bool:  # the move out of cell q in heading h
+        if fwd[q] == 0 or fwd[q + off[h]] == 0:
+            return False
+        return (h & 1) == 0 or (fwd[q + side[h]] != 0 and fwd[q + up[h]] != 0)
+
+    n = fwd.shape[0] * 8
+    t = np.full(n, NO_ROUTE, dtype=np.int32)
+    cur = np.empty(n, dtype=np.int64)
+    seeds = np.empty(2 * n + 8, dtype=np.int64)
+    nseed = 0
+    for h in range(8):
+        if gh < 0 or h == gh:
+            seeds[nseed] = goal_cell * 8 + h
+            nseed += 1
+    level = 0
+    while nseed > 0:
+        ncur = 0
+        for i in range(nseed):
+            s = seeds[i]
+            if t[s] <= level:
+                continue
+            h = s & 7
+            step = off[h] * 8
+            p = s >> 3
+            # Every state that drives straight into s shares its level: trace the ray back.
+            while True:
+                t[s] = level
+                cur[ncur] = s
+                ncur += 1
+                q = p - off[h]
+                if not forward_ok(q, h):
+                    break
+                s -= step
+                p = q
+                if t[s] <= level:
+                    break
+        nseed = 0
+        for i in range(ncur):
+            s = cur[i]
+            if fwd[s >> 3] != 0 and turn[s >> 3] != 0:
+                base = s & ~7
+                h = s & 7
+                a = base + ((h + 1) & 7)
+                b = base + ((h + 7) & 7)
+                if t[a] > level + 1:
+                    seeds[nseed] = a
+                    nseed += 1
+                if t[b] > level + 1:
+                    seeds[nseed] = b
+                    nseed += 1
+        level += 1
+    return t
 
 
 @njit(cache=True, nogil=True)
@@ -323,8 +401,8 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
            cost_diag: Int64Array, turn_cost: int, sr: int, sc: int, sh: int,
            gr: int, gc: int, gh: int, table: Int64Array, g: Int64Array, parent: Int64Array,
            seen: Int32Array, closed: Int32Array, stamp: int, to_go: Int64Array,
-           complete: bool, dist_lb: Int64Array, learned: Int64Array, order: Int64Array,
-           max_expansions: int) -> tuple[int, int, Int64Array]:
+           complete: bool, dist_lb: Int64Array, learned: Int64Array, turns: Int32Array,
+           turn_width: int, order: Int64Array, max_expansions: int) -> tuple[int, int, Int64Array]:
     """A* from (sr, sc, sh) to the goal cell (gr, gc) at heading gh (-1: any).
 
     ``g``, ``parent``, ``seen`` and ``closed`` are workspace arrays of one entry a state, reused
@@ -333,28 +411,97 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
     goal and start (when complete, cells that cannot reach the goal are never entered).
     The heuristic is ``max(dist_lb[cell] + turn bound, learned[state])``: ``dist_lb`` a
     consistent per-cell distance bound (see :func:`absorb_cost_to_go`), ``learned`` a
-    consistent per-state bound from earlier searches (zeros: none). Expanded states are written
+    consistent per-state bound from earlier searches (zeros: none). ``turns`` (empty: none) is
+    the :func:`turn_field` to this goal over these maps (padded layout, ``turn_width`` =
+    cols + 2): where larger it replaces the turn bound, and
+    states it says cannot reach the goal are never entered. Expanded states are written
     to ``order`` in expansion order (for :func:`learn`). It stops with cost CAPPED after
     ``max_expansions`` (-1: no limit). Returns (cost, expansions, states) with states the path's
     state indices from start to goal (``((row * cols) + col) * 8 + h``); cost -1 and no states
     when no path exists.
     """
     rows, cols = fwd_free.shape
-    cap = 1024
+    # Every expansion pushes at most 3 entries, so the heap never outgrows this (np.empty
+    # touches no memory until used). The heap and heuristic are inner functions, which numba
+    # inlines: calls to separate jitted functions taking arrays pay reference counting on
+    # every call, which cost about half of the search time.
+    cap = 3 * g.shape[0] + 8
     hf = np.empty(cap, dtype=np.int64)
     hg = np.empty(cap, dtype=np.int64)
     hs = np.empty(cap, dtype=np.int64)
     ge = gh if gh >= 0 else 8
+
+    def less(i: int, j: int) -> bool:
+        if hf[i] != hf[j]:
+            return bool(hf[i] < hf[j])
+        if hg[i] != hg[j]:
+            return bool(hg[i] > hg[j])
+        return bool(hs[i] < hs[j])
+
+    def swap(i: int, j: int) -> None:
+        hf[i], hf[j] = hf[j], hf[i]
+        hg[i], hg[j] = hg[j], hg[i]
+        hs[i], hs[j] = hs[j], hs[i]
+
+    def push(n: int, f: int, gv: int, sv: int) -> int:
+        hf[n] = f
+        hg[n] = gv
+        hs[n] = sv
+        i = n
+        while i > 0:
+            p = (i - 1) >> 1
+            if less(i, p):
+                swap(i, p)
+                i = p
+            else:
+                break
+        return n + 1
+
+    def pop(n: int) -> int:  # moves the top entry to n - 1, restores the heap over [0, n - 1)
+        n -= 1
+        swap(0, n)
+        i = 0
+        while True:
+            a = 2 * i + 1
+            if a >= n:
+                break
+            m = a
+            if a + 1 < n and less(a + 1, a):
+                m = a + 1
+            if less(m, i):
+                swap(i, m)
+                i = m
+            else:
+                break
+        return n
+
+    use_turns = turns.shape[0] > 0
+
+    def heuristic(r: int, c: int, h: int, sv: int) -> int:  # -1: the goal is out of reach
+        bound = table[h, displacement_class(gc - c, gr - r), ge]
+        if use_turns:
+            # Exact fewest turns >= the direction bound; both are consistent.
+            tv = turns[((r + 1) * turn_width + c + 1) * 8 + h]
+            if tv >= NO_ROUTE:
+                return -1
+            bound = max(bound, tv)
+        base = dist_lb[r, c] + turn_cost * bound
+        # The max of two consistent heuristics is consistent (Adaptive A*: ``learned`` holds
+        # g(goal) - g(s) from earlier searches to this goal, 0 where nothing was learned).
+        return int(max(base, learned[sv]))
+
     s0 = (sr * cols + sc) * 8 + sh
     g[s0] = 0
     parent[s0] = -1
     seen[s0] = stamp
-    n = _push(hf, hg, hs, 0, _heuristic(sr, sc, sh, gr, gc, ge, turn_cost, table, dist_lb, learned, s0),
-              0, s0)
+    h0 = heuristic(sr, sc, sh, s0)
+    if h0 < 0:
+        return -1, 0, np.empty(0, dtype=np.int64)
+    n = push(0, h0, 0, s0)
     expansions = 0
     found = -1
     while n > 0:
-        n = _pop(hf, hg, hs, n)
+        n = pop(n)
         s = hs[n]
         gs = hg[n]
         if closed[s] == stamp or gs != g[s]:
@@ -371,10 +518,6 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
         if r == gr and c == gc and (gh < 0 or h == gh):
             found = s
             break
-        if n + 3 > hf.shape[0]:
-            hf = _grow(hf)
-            hg = _grow(hg)
-            hs = _grow(hs)
         # Forward move in the current heading.
         nr = r + DY[h]
         nc = c + DX[h]
@@ -389,11 +532,12 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
                 ng = gs + step
                 reachable = not complete or to_go[nr, nc] >= 0
                 if reachable and closed[t] != stamp and (seen[t] != stamp or ng < g[t]):
-                    g[t] = ng
-                    seen[t] = stamp
-                    parent[t] = s
-                    ht = _heuristic(nr, nc, h, gr, gc, ge, turn_cost, table, dist_lb, learned, t)
-                    n = _push(hf, hg, hs, n, ng + ht, ng, t)
+                    ht = heuristic(nr, nc, h, t)
+                    if ht >= 0:
+                        g[t] = ng
+                        seen[t] = stamp
+                        parent[t] = s
+                        n = push(n, ng + ht, ng, t)
         # Turns in place, +-45 deg.
         if turn_free[r, c]:
             for dh in (1, 7):
@@ -401,11 +545,12 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
                 t = cell * 8 + nh
                 ng = gs + turn_cost
                 if closed[t] != stamp and (seen[t] != stamp or ng < g[t]):
-                    g[t] = ng
-                    seen[t] = stamp
-                    parent[t] = s
-                    ht = _heuristic(r, c, nh, gr, gc, ge, turn_cost, table, dist_lb, learned, t)
-                    n = _push(hf, hg, hs, n, ng + ht, ng, t)
+                    ht = heuristic(r, c, nh, t)
+                    if ht >= 0:
+                        g[t] = ng
+                        seen[t] = stamp
+                        parent[t] = s
+                        n = push(n, ng + ht, ng, t)
     if found < 0:
         return -1, expansions, np.empty(0, dtype=np.int64)
     length = 1
@@ -434,6 +579,7 @@ class SearchWorkspace:
         self.closed = np.empty(0, dtype=np.int32)
         self.order = np.empty(0, dtype=np.int64)
         self.no_learning = np.zeros(0, dtype=np.int64)  # all zeros: a search that learned nothing
+        self.no_turns = np.zeros(0, dtype=np.int32)  # no turn field
 
     def next_stamp(self, n_states: int) -> int:
         """A fresh stamp for a search over ``n_states`` states (arrays resized when needed)."""
@@ -474,16 +620,18 @@ class HeuristicMemory:
 def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array,
                 cost_straight: Int64Array, cost_diag: Int64Array, turn_cost: int,
                 start: tuple[int, int, int], goal: tuple[int, int, int],
-                quick_expansions: int = QUICK_EXPANSIONS,
+                quick_expansions: int | None = None,
                 memory: HeuristicMemory | None = None) -> tuple[int, int, Int64Array, bool]:
     """:func:`search` with a workspace: start (row, col, h), goal (row, col, h or -1).
 
     The cost-to-go first runs from the goal on a small budget of cells: enough to find a
     small enclosure of the goal at once and to sharpen the heuristic around it. A search on
-    that partial cost-to-go (unsettled cells fall back to the octile distance) answers easy
-    requests within ``quick_expansions``; only when it runs out is the full cost-to-go
-    computed (it also tells a large enclosure apart) and the search run again without limit.
-    Every partial cost-to-go is a consistent heuristic, so the optimum is the same either way.
+    that partial cost-to-go (unsettled cells fall back to the octile distance) and the
+    tabulated turn bound answers easy requests within ``quick_expansions`` (None: the default
+    rule at :data:`FIELD_STATES_PER_EXPANSION`). When it runs out,
+    the full cost-to-go (it also tells a large enclosure apart) and the turn field
+    (:func:`turn_field`) are computed and the search runs again without limit. Every bound
+    used is consistent, so the optimum is the same either way.
     With ``memory`` (for this goal, on maps that only got more blocked or dearer since it was
     taught) the heuristic also uses what earlier searches learned, and this search teaches it.
     Returns (cost or -1, expansions over both attempts, states, enclosed): ``enclosed`` when
@@ -508,22 +656,26 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
         dist_lb = memory.dist_lb
         learned = memory.learned
     absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+    width = cols + 2
     cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                  sr, sc, start[2], gr, gc, goal[2],
                                  TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
-                                 dist, complete, dist_lb, learned, ws.order,
-                                 -1 if exact else quick_expansions)
+                                 dist, complete, dist_lb, learned, ws.no_turns, width, ws.order,
+                                 quick_expansions if quick_expansions is not None
+                                 else max(QUICK_EXPANSIONS, rows * cols * 8 // FIELD_STATES_PER_EXPANSION))
     total = int(spent)
     if cost == CAPPED:
-        dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
-        if dist[sr, sc] < 0:
-            return -1, total, np.empty(0, dtype=np.int64), True
-        absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+        if not exact:
+            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
+            if dist[sr, sc] < 0:
+                return -1, total, np.empty(0, dtype=np.int64), True
+            absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+        turns = turn_field(pad(fwd_free), pad(turn_free), width, (gr + 1) * width + gc + 1, goal[2])
         stamp = ws.next_stamp(rows * cols * 8)
         cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                      sr, sc, start[2], gr, gc, goal[2],
                                      TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
-                                     dist, complete, dist_lb, learned, ws.order, -1)
+                                     dist, complete, dist_lb, learned, turns, width, ws.order, -1)
         total += int(spent)
     if memory is not None and cost >= 0:
         learn(memory.learned, ws.order, int(spent), ws.g, int(cost))
@@ -534,7 +686,7 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
 def run_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array,
                cost_straight: Int64Array, cost_diag: Int64Array, turn_cost: int,
                start: tuple[int, int, int], goal: tuple[int, int, int],
-               quick_expansions: int = QUICK_EXPANSIONS,
+               quick_expansions: int | None = None,
                memory: HeuristicMemory | None = None) -> tuple[int, int, Int64Array]:
     """(cost or -1, expansions, states) of :func:`plan_search`."""
     cost, expansions, states, _ = plan_search(ws, fwd_free, turn_free, cost_straight, cost_diag,

@@ -318,7 +318,11 @@ def warm_up() -> None:
     seen = moved.copy()
     seen[2, 2] = Cell.FREE  # an unknown cell seen free: the patch rewrites costs
     replanner.plan(OccupancyGrid(0.0, 0.0, 0.05, seen, depth), Waypoint(0.25, 0.3, 0.0), (0.7, 0.3), 0.0)
-    # Kernels the small plan may not reach (smoothing of a path with several turns).
+    # Kernels the small plan may not reach (smoothing of a path with several turns, the turn
+    # field of a long search).
     free = np.ones((4, 4), dtype=np.uint8)
     line_free(free, 0, 0, 3, 2)
+    costs = np.full((4, 4), STRAIGHT, dtype=np.int64)
+    plan_search(SearchWorkspace(), free, free, costs, costs * 1414 // 1000, STRAIGHT, (0, 0, 0), (3, 2, -1),
+                quick_expansions=0)
     displacement_class(1, 2)

@@ -35,7 +35,9 @@ stream about 90 % of the expansions have f below the new optimum, so stopping ea
 intact rest of the old path saves little); the learned values save expansions mainly behind
 the rock and when the start only moved (see tests/unit/planning/test_replan_adaptive.py). A
 replan with a rock on the path therefore costs about what a fresh plan does, less the map
-rebuild.
+rebuild. What does see the extra turns is the turn field (:func:`~marted.planning.astar.turn_field`),
+which any search computes once it runs long (fresh or replan alike); keeping it from sweep to
+sweep for the replanner was measured and cost more than it saved (see that module's notes).
 
 Either way the answer has the cost and tier a fresh plan on the new grid has.
 """
