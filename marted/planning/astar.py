@@ -390,13 +390,6 @@ def turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, goal_cell: int, gh
 
 
 @njit(cache=True, nogil=True)
-def _grow(a: Int64Array) -> Int64Array:
-    b = np.empty(2 * a.shape[0], dtype=np.int64)
-    b[: a.shape[0]] = a
-    return b
-
-
-@njit(cache=True, nogil=True)
 def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Array,
            cost_diag: Int64Array, turn_cost: int, sr: int, sc: int, sh: int,
            gr: int, gc: int, gh: int, table: Int64Array, g: Int64Array, parent: Int64Array,
