@@ -73,6 +73,10 @@ CAPPED = -2  # search() cost when it stopped at max_expansions
 # attempt has spent about twice that bounds the loss either way (ski rental).
 QUICK_EXPANSIONS = 2048
 FIELD_STATES_PER_EXPANSION = 32
+# A memory's turn field is computed afresh once this share of cells (Forward or Turn bits) got
+# blocked since: a rock changes about 10 % once inflated, and a field a rock or two out of
+# date still sees most of the detours.
+STALE_SHARE = 0.2
 UNREACHABLE = np.iinfo(np.int64).max // 4
 NO_ROUTE = 1 << 20  # a turn field's value where no lattice path reaches the goal
 _ZERO_CLASS = 16
@@ -218,87 +222,85 @@ def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64
 
     Stops once the start cell (sr, sc) is settled, or ``budget`` cells are (-1: no limit).
     Returns (cost, floor, complete): ``cost`` is exact where >= 0 and -1 where not settled;
-    unsettled cells cost at least ``floor`` (the last settled cost); ``complete`` means the
-    search ran out first, so unsettled cells cannot reach the goal at all. Any lattice path
-    pays at least this in distance, and an exact shortest-path distance (or the floor beyond
-    it) is consistent for every forward move.
+    unsettled cells cost at least ``floor``; ``complete`` means the search ran out first, so
+    unsettled cells cannot reach the goal at all. Any lattice path pays at least this in
+    distance, and an exact shortest-path distance (or the floor beyond it) is consistent for
+    every forward move: a settled cell costs less than ``floor`` plus the cheapest step.
+
+    The queue is Dial's buckets of width ``w`` = the cheapest step: a cell settled from bucket
+    k lowers its neighbours into bucket k + 1 or later, so a bucket's cells are final in any
+    order and no heap is needed (Dial 1969; delta-stepping with delta = the least edge weight).
     """
     rows, cols = fwd_free.shape
-    shift = 1
-    while (1 << shift) < rows * cols:
-        shift += 1
-    mask = (1 << shift) - 1
-    dist = np.full((rows, cols), -1, dtype=np.int64)
-    tent = np.full((rows, cols), UNREACHABLE, dtype=np.int64)
-    # Each settled cell pushes at most 8 entries: room for all (np.empty touches nothing).
-    # Inner functions, not the module's heap functions: numba inlines them, while calls
-    # taking arrays pay reference counting on every call.
-    heap = np.empty(8 * rows * cols + 8, dtype=np.int64)
-
-    def push(n: int, key: int) -> int:
-        heap[n] = key
-        i = n
-        while i > 0:
-            p = (i - 1) >> 1
-            if heap[i] < heap[p]:
-                heap[i], heap[p] = heap[p], heap[i]
-                i = p
-            else:
-                break
-        return n + 1
-
-    def pop(n: int) -> int:  # moves the smallest key to heap[n - 1]
-        n -= 1
-        heap[0], heap[n] = heap[n], heap[0]
-        i = 0
-        while True:
-            a = 2 * i + 1
-            if a >= n:
-                break
-            m = a
-            if a + 1 < n and heap[a + 1] < heap[a]:
-                m = a + 1
-            if heap[m] < heap[i]:
-                heap[i], heap[m] = heap[m], heap[i]
-                i = m
-            else:
-                break
-        return n
-
-    tent[gr, gc] = 0
-    n = push(0, gr * cols + gc)  # key = cost << shift | cell
+    n = rows * cols
+    w = UNREACHABLE
+    top = 1
+    for r in range(rows):
+        for c in range(cols):
+            w = min(w, cost_straight[r, c], cost_diag[r, c])
+            top = max(top, cost_straight[r, c], cost_diag[r, c])
+    w = max(w, 1)
+    nb = top // w + 2  # a step never jumps more buckets than this: the ring never wraps onto itself
+    dist = np.full(n, -1, dtype=np.int64)
+    tent = np.full(n, UNREACHABLE, dtype=np.int64)
+    head = np.full(nb, -1, dtype=np.int64)
+    # One node per insertion, at most 8 per settled cell (np.empty touches nothing).
+    node_cell = np.empty(8 * n + 8, dtype=np.int64)
+    node_next = np.empty(8 * n + 8, dtype=np.int64)
+    goal = gr * cols + gc
+    tent[goal] = 0
+    node_cell[0] = goal
+    node_next[0] = -1
+    head[0] = 0
+    nodes = 1
+    pending = 1
+    start = sr * cols + sc if sr >= 0 else -1
     floor = 0
     settled = 0
-    while n > 0:
-        n = pop(n)
-        key = heap[n]
-        cell = key & mask
-        d = key >> shift
-        r = cell // cols
-        c = cell % cols
-        if dist[r, c] >= 0 or d != tent[r, c]:
-            continue
-        dist[r, c] = d
-        floor = d
-        settled += 1
-        if (r == sr and c == sc) or settled == budget:
-            return dist, floor, False
-        # Predecessors a of this cell b: the move a -> b costs b's step cost.
-        for k in range(8):
-            ar = r - DY[k]
-            ac = c - DX[k]
-            if ar < 0 or ar >= rows or ac < 0 or ac >= cols or not fwd_free[ar, ac] or dist[ar, ac] >= 0:
-                continue
-            if k % 2 == 1:
-                if not (fwd_free[ar, c] and fwd_free[r, ac]):
+    k = 0
+    while pending > 0:
+        b = k % nb
+        node = head[b]
+        head[b] = -1
+        floor = k * w
+        while node >= 0:
+            cell = node_cell[node]
+            node = node_next[node]
+            pending -= 1
+            d = tent[cell]
+            if dist[cell] >= 0 or d // w != k:
+                continue  # settled already, or lowered into an earlier bucket since
+            dist[cell] = d
+            settled += 1
+            if cell == start or settled == budget:
+                return dist.reshape(rows, cols), floor, False
+            r = cell // cols
+            c = cell % cols
+            # Predecessors a of this cell: the move a -> cell costs the cell's step cost.
+            for h in range(8):
+                ar = r - DY[h]
+                ac = c - DX[h]
+                if ar < 0 or ar >= rows or ac < 0 or ac >= cols or not fwd_free[ar, ac]:
                     continue
-                nd = d + cost_diag[r, c]
-            else:
-                nd = d + cost_straight[r, c]
-            if nd < tent[ar, ac]:
-                tent[ar, ac] = nd
-                n = push(n, (nd << shift) | (ar * cols + ac))
-    return dist, floor, True
+                a = ar * cols + ac
+                if dist[a] >= 0:
+                    continue
+                if h % 2 == 1:
+                    if not (fwd_free[ar, c] and fwd_free[r, ac]):
+                        continue
+                    nd = d + cost_diag[r, c]
+                else:
+                    nd = d + cost_straight[r, c]
+                if nd < tent[a]:
+                    tent[a] = nd
+                    bb = (nd // w) % nb
+                    node_cell[nodes] = a
+                    node_next[nodes] = head[bb]
+                    head[bb] = nodes
+                    nodes += 1
+                    pending += 1
+        k += 1
+    return dist.reshape(rows, cols), floor, True
 
 
 def pad(a: UInt8Array) -> UInt8Array:
@@ -597,6 +599,14 @@ class HeuristicMemory:
     :func:`absorb_cost_to_go`). Both stay admissible and consistent while cells only get blocked
     or dearer: the owner must drop the memory when any cell of the maps gets freer or cheaper,
     or the goal state changes. The start may move freely (every value is a bound to the goal).
+
+    ``turns`` is the last :func:`turn_field` computed toward this goal (None: no search to it
+    has run long), with the padded maps it is exact for. On maps that only lost free cells it
+    stays admissible and consistent (every path of the new lattice exists in the old one, and
+    a shortest-path distance obeys the triangle inequality over every move it has), so the next
+    search uses it at once, skipping the short first attempt that a search to this goal has
+    already been seen to outrun; it is computed afresh once ``STALE_SHARE`` of the cells have
+    been blocked since.
     """
 
     def __init__(self, shape: tuple[int, int], goal: tuple[int, int, int]) -> None:
@@ -605,9 +615,25 @@ class HeuristicMemory:
         self.learned = np.zeros(shape[0] * shape[1] * 8, dtype=np.int64)
         self.dist_lb = np.zeros(shape, dtype=np.int64)
         self.searches = 0  # searches that taught this memory
+        self.turns: Int32Array | None = None
+        self.turn_maps: tuple[UInt8Array, UInt8Array] | None = None  # padded Forward, Turn
+        self.field_reuses = 0  # searches that used ``turns`` without computing it
 
     def fits(self, shape: tuple[int, int], goal: tuple[int, int, int]) -> bool:
         return self.shape == shape and self.goal == goal
+
+    def forget(self, goal: tuple[int, int, int]) -> None:
+        """Everything learned, for ``goal`` on maps of the same shape. The arrays are kept and
+        zeroed: a fresh 0.75 MB array pays a page fault on each page first touched, which
+        measured 0.1-0.2 ms a search."""
+        self.goal = goal
+        self.learned.fill(0)
+        self.dist_lb.fill(0)
+        self.searches = 0
+        self.to_go = None
+        self.turns = None
+        self.turn_maps = None
+        self.field_reuses = 0
 
 
 def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array,
@@ -650,12 +676,48 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
         learned = memory.learned
     absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
     width = cols + 2
+    cap = (quick_expansions if quick_expansions is not None
+           else max(QUICK_EXPANSIONS, rows * cols * 8 // FIELD_STATES_PER_EXPANSION))
+    if memory is not None and memory.turns is not None:
+        # An earlier search to this goal ran long: search with the turn field at once.
+        fwd_p, turn_p = pad(fwd_free), pad(turn_free)
+        old_fwd, old_turn = memory.turn_maps  # type: ignore[misc]
+        if (fwd_p > old_fwd).any() or (turn_p > old_turn).any():
+            raise ValueError("heuristic memory used on maps with cells freed since it was taught")
+        if not exact:
+            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
+            if dist[sr, sc] < 0:
+                return -1, 0, np.empty(0, dtype=np.int64), True
+            absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+        fresh_field = (np.count_nonzero(old_fwd != fwd_p) + np.count_nonzero(old_turn != turn_p)
+                       > STALE_SHARE * rows * cols)
+        total = 0
+        while True:
+            if fresh_field:
+                memory.turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
+                memory.turn_maps = (fwd_p, turn_p)
+            cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
+                                         sr, sc, start[2], gr, gc, goal[2],
+                                         TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
+                                         dist, complete, dist_lb, learned, memory.turns, width, ws.order,
+                                         -1 if fresh_field else cap)
+            total += int(spent)
+            if cost != CAPPED:
+                break
+            # The rocks since made the field too weak here (a search that cannot succeed any
+            # more must otherwise exhaust the lattice; a fresh field proves it at once).
+            fresh_field = True
+            stamp = ws.next_stamp(rows * cols * 8)
+        if not fresh_field:
+            memory.field_reuses += 1
+        if cost >= 0:
+            learn(memory.learned, ws.order, int(spent), ws.g, int(cost))
+            memory.searches += 1
+        return int(cost), total, states, False
     cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                  sr, sc, start[2], gr, gc, goal[2],
                                  TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
-                                 dist, complete, dist_lb, learned, ws.no_turns, width, ws.order,
-                                 quick_expansions if quick_expansions is not None
-                                 else max(QUICK_EXPANSIONS, rows * cols * 8 // FIELD_STATES_PER_EXPANSION))
+                                 dist, complete, dist_lb, learned, ws.no_turns, width, ws.order, cap)
     total = int(spent)
     if cost == CAPPED:
         if not exact:
@@ -663,7 +725,10 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
             if dist[sr, sc] < 0:
                 return -1, total, np.empty(0, dtype=np.int64), True
             absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
-        turns = turn_field(pad(fwd_free), pad(turn_free), width, (gr + 1) * width + gc + 1, goal[2])
+        fwd_p, turn_p = pad(fwd_free), pad(turn_free)
+        turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
+        if memory is not None:
+            memory.turns, memory.turn_maps = turns, (fwd_p, turn_p)
         stamp = ws.next_stamp(rows * cols * 8)
         cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                      sr, sc, start[2], gr, gc, goal[2],

@@ -67,6 +67,10 @@ MERGE_GAP = 8
 # Windows (grown by the inflation reach) covering this share of the grid are rebuilt instead
 # (measured: a patch costs about twice a rebuild per cell, as the grown windows overlap).
 REBUILD_SHARE = 0.5
+# A grid differing from the cached one in more than this share of cells is a new field: the
+# replanner starts over (a sweep's new marks change 0-140 cells of the 50 mm arena's 11 700 in
+# the recorded missions, a fresh layout 270-400).
+NEW_FIELD_SHARE = 0.02
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,7 +86,7 @@ class ReplanStats:
 
     changed_cells: int
     windows: int
-    rebuilt: bool  # maps built from scratch (first grid or new geometry)
+    rebuilt: bool  # maps built from scratch (first grid, new geometry or a new field)
     reused: bool  # the previous answer was returned without a search
     skipped_tiers: int = 0  # tiers not searched because they were known to fail still
     learned_tiers: int = 0  # tiers searched with a heuristic learned by earlier searches
@@ -230,6 +234,11 @@ class Replanner:
         check_grid(grid)
         query = _Query(start, goal_xy, goal_yaw_rad)
         cached = {t: v for t, v in self._maps.items() if self._same_geometry(v[0], grid)}
+        if cached and any(np.count_nonzero(v[0].cells != grid.cells) > NEW_FIELD_SHARE * grid.cells.size
+                          for v in cached.values()):
+            # A new field of obstacles, not a sweep's update: start over as a fresh plan does
+            # (diffing, patching and the reuse checks would only add to a rebuild).
+            cached = {}
         rebuilt = not cached
         updated: dict[int, TierMaps] = {}
         relaxed: dict[int, bool] = {}  # tier -> some cell got freer or cheaper since its cached maps

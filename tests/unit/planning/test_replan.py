@@ -11,7 +11,7 @@ from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid, Waypoint
 from marted.planning.layout import random_rmc_layout
 from marted.planning.planner import Planner, PlanningError
-from marted.planning.replan import Replanner, changed_windows
+from marted.planning.replan import NEW_FIELD_SHARE, Replanner, changed_windows
 from marted.planning.tiers import TIERS, build_tier_maps
 
 ROVER = RoverConfig()
@@ -71,15 +71,31 @@ def test_incremental_maps_equal_a_rebuild(seed, policy):
         grid = new
 
 
-def test_a_large_change_rebuilds_the_maps_and_still_equals_a_fresh_plan():
+def test_a_new_field_starts_over_and_still_equals_a_fresh_plan():
     replanner = Replanner(ROVER, PLANNING)
     start, goal = Waypoint(0.9, 1.6, 0.0), (6.2, 2.0)
     replanner.plan(random_rmc_layout(0, 0.05).grid, start, goal)
-    other = random_rmc_layout(1, 0.05).grid  # a new field: far too many windows to patch
+    other = random_rmc_layout(1, 0.05).grid  # a new layout: more than NEW_FIELD_SHARE changed
+    assert np.count_nonzero(other.cells != random_rmc_layout(0, 0.05).grid.cells) > NEW_FIELD_SHARE * other.cells.size
     result = replanner.plan(other, start, goal)
-    assert replanner.stats.windows >= 2 and not replanner.stats.rebuilt
-    assert replanner.stats.patched_tiers == 0
+    assert replanner.stats.rebuilt and replanner.stats.patched_tiers == 0
     fresh = Planner(ROVER, PLANNING).plan(other, start, goal)
+    assert (result.ok, result.tier, result.cost) == (fresh.ok, fresh.tier, fresh.cost)
+
+
+def test_a_spread_change_rebuilds_the_maps_and_still_equals_a_fresh_plan():
+    replanner = Replanner(ROVER, PLANNING)
+    start, goal = Waypoint(0.9, 1.6, 0.0), (6.2, 2.0)
+    grid = random_rmc_layout(0, 0.05).grid
+    replanner.plan(grid, start, goal)
+    cells = grid.cells.copy()
+    for r, c in [(r, c) for r in (6, 26, 56, 72) for c in (40, 70, 100, 145)]:
+        cells[r, c] = Cell.CONVEX  # 16 single cells far apart: few cells, many windows
+    spread = OccupancyGrid(grid.origin_x_m, grid.origin_y_m, grid.resolution_m, cells, grid.depth_m, 1.0)
+    result = replanner.plan(spread, start, goal)
+    assert replanner.stats.windows >= 8 and not replanner.stats.rebuilt
+    assert replanner.stats.patched_tiers == 0  # grown windows over REBUILD_SHARE: inflated afresh
+    fresh = Planner(ROVER, PLANNING).plan(spread, start, goal)
     assert (result.ok, result.tier, result.cost) == (fresh.ok, fresh.tier, fresh.cost)
 
 
