@@ -37,10 +37,12 @@ ray. ``T`` is an exact shortest-path distance over the lattice's moves, at least
 bound, so the distance bound plus the turn penalty times ``T`` is still consistent, and states
 it cannot route to the goal are never entered. It touches each reachable state once (about
 0.5 ms at 50 mm, what some 1 500 expansions cost) and cuts such searches by 5-30x.
-Measured and kept out: keeping ``T`` across sweeps for the replanner, exactly (a dynamic
-shortest-path update, Ramalingam and Reps 1996, re-solved 5 000-15 000 states for a rock on the
-path and cost more than a fresh field) or for a superset of the maps (admissible, but it cost
-more than it saved on replans that mostly expand a few hundred states).
+A replanner's :class:`HeuristicMemory` carries the field of a long search to the goal's next
+search (still admissible while cells only get blocked). Measured and kept out: keeping ``T``
+exact across sweeps (a dynamic shortest-path update, Ramalingam and Reps 1996, re-solved
+5 000-15 000 states for a rock on the path and cost more than a fresh field), and a field for
+every later search to a goal (it sped up long replans but slowed the many that expand a few
+hundred states, raising the median).
 A replanner may pass a :class:`HeuristicMemory`: the heuristic is then the max of the above
 (with the distance bounds of earlier searches to the same goal) and the values learned by
 earlier searches (Adaptive A*); the max of consistent heuristics is consistent.

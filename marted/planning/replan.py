@@ -36,8 +36,10 @@ intact rest of the old path saves little); the learned values save expansions ma
 the rock and when the start only moved (see tests/unit/planning/test_replan_adaptive.py). A
 replan with a rock on the path therefore costs about what a fresh plan does, less the map
 rebuild. What does see the extra turns is the turn field (:func:`~marted.planning.astar.turn_field`),
-which any search computes once it runs long (fresh or replan alike); keeping it from sweep to
-sweep for the replanner was measured and cost more than it saved (see that module's notes).
+which any search computes once it runs long (fresh or replan alike) and which the memory then
+carries to the next search of the goal (see that module's notes). A grid differing in more
+than ``NEW_FIELD_SHARE`` of its cells is a new field: the replanner starts over, as a fresh
+plan does.
 
 Either way the answer has the cost and tier a fresh plan on the new grid has.
 """
