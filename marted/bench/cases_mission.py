@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -92,39 +93,31 @@ def _mission_plan_queries() -> list[Query]:
     return queries
 
 
-def _mission_plans(replan: bool) -> Callable[[], Callable[[], object]]:
-    """One planning query of a real mission per call, in mission order: through one Replanner
-    (as the daemon plans) or from scratch; the two medians compare replanning on the stream a
-    mission really produces (most sweeps change cells away from the path)."""
+@functools.cache
+def _mission_paired() -> dict[str, list[float]]:
+    from marted.bench.cases_planning import paired_times
+    from marted.config import load
+    from marted.planning.planner import warm_up
+
+    warm_up()
+    config = load("configs/sim.toml")
+    return paired_times(_mission_plan_queries(), config.rover, config.planning, passes=MISSION_PASSES)
+
+
+def _mission_plans(key: str) -> Callable[[], Callable[[], object]]:
+    """Every planning query of a real mission but its first, in mission order, through a
+    Replanner (as the daemon plans) and from scratch, timed on the same call one after the
+    other (:func:`~marted.bench.cases_planning.paired_times`); ``key`` picks the planner, or
+    the per-call ratio."""
     def setup() -> Callable[[], object]:
-        from marted.config import load
-        from marted.planning.planner import Planner, PlanningError, warm_up
-        from marted.planning.replan import Replanner
-
-        warm_up()
-        queries = _mission_plan_queries()
-        config = load("configs/sim.toml")
-
-        def fresh() -> Planner | Replanner:
-            return Replanner(config.rover, config.planning) if replan else Planner(config.rover, config.planning)
-
-        planner = [fresh()]
-        position = [0]
-
-        def call() -> object:
-            if position[0] == len(queries):
-                position[0] = 0  # the stream again, from a fresh replanner
-                planner[0] = fresh()
-            grid, start, goal, yaw = queries[position[0]]
-            position[0] += 1
-            try:
-                return planner[0].plan(grid, start, goal, yaw)
-            except PlanningError as err:
-                return err
-
-        return call
+        if key == "ratio":
+            return lambda: _mission_paired()["ratio_sweep"]
+        return lambda: _mission_paired()[f"{key}_sweep"] + _mission_paired()[f"{key}_new_field"]
 
     return setup
+
+
+MISSION_PASSES = 10  # passes over the mission's queries (19 in 300 s)
 
 
 CASES = [
@@ -134,10 +127,12 @@ CASES = [
               note="the same with the MCAP flight recording: the ratio is the recording overhead"),
     BenchCase("mission.sim_10min_wall", "s", _mission_10min, repeats=3, goal=30.0,
               note="one 10-minute simulated mission in virtual time (issue 8 goal: <= 30 s)"),
-    BenchCase("mission.plans_scratch", "ms", _mission_plans(False), repeats=200,
-              note="every planning query of a 300 s mission (seed 1), each from scratch"),
-    BenchCase("mission.plans_replan", "ms", _mission_plans(True), repeats=200,
-              note="the same queries in order through one Replanner (the daemon's way); compare the medians"),
+    BenchCase("mission.plans_scratch", "ms", _mission_plans("scratch"), samples=True,
+              note="every planning query of a 300 s mission (seed 1), each from scratch (paired)"),
+    BenchCase("mission.plans_replan", "ms", _mission_plans("replan"), samples=True,
+              note="the same queries in order through one Replanner (the daemon's way), paired"),
+    BenchCase("mission.plans_ratio", "x", _mission_plans("ratio"), samples=True,
+              note="replan / scratch time of each of those queries (< 1: the replanner is faster)"),
     BenchCase("mission.realtime_attitude_lateness", "ms", _realtime_lateness, samples=True, goal=2.0,
               note="16 ms attitude task lateness, 40 s real-time run with sweep, detection, planning (p99 goal 2 ms)"),
 ]

@@ -6,14 +6,21 @@ more than one obstacle field. Goals (issue 6): clear path <= 2 ms median, boxed-
 all three tiers <= 10 ms worst (compare the p99), both at 50 mm; 25 mm is reported.
 
 The sweep cases time replanning on streams of grids (a rock per sweep, far from or on the
-path, with a fixed or a moving start): from scratch, through the Replanner, and through D*
-Lite (:class:`DStarPlanner`, kept for comparison; the Replanner does not use it).
+path, with a fixed or a moving start). The Replanner and a scratch Planner are timed on the
+same call one after the other (:func:`paired_times`): on this shared 2-core machine separate
+runs of one case moved by up to 1.5x, which swamped the difference. Calls where the
+replanner saw a new field of obstacles (a stream that got too crowded restarts from a fresh
+layout) are reported apart, as ``new_field``. D* Lite (:class:`DStarPlanner`, kept for
+comparison; the Replanner does not use it) is timed on its own.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import itertools
 import math
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -111,23 +118,6 @@ def _sweeps(on_path: bool) -> list[OccupancyGrid]:
     return grids
 
 
-def _stream(on_path: bool, incremental: bool) -> Callable[[], Callable[[], object]]:
-    def setup() -> Callable[[], object]:
-        warm_up()
-        rover, planning = RoverConfig(), PlanningConfig()
-        grids = _sweeps(on_path)
-        planner: Planner | Replanner = Replanner(rover, planning) if incremental else Planner(rover, planning)
-        planner.plan(grids[0], START, GOAL)
-        it = itertools.cycle(grids[1:])
-
-        def call() -> object:
-            return planner.plan(next(it), START, GOAL)
-
-        return call
-
-    return setup
-
-
 ADVANCE = 4  # lattice states the rover drives between sweeps (about 0.2 m)
 LOOKAHEAD = 30  # the new rock lands this many states ahead on the path (about 1.5 m)
 
@@ -164,17 +154,6 @@ def _moving_sweeps() -> list[tuple[OccupancyGrid, Waypoint]]:
     return out
 
 
-def _moving(incremental: bool) -> Callable[[], Callable[[], object]]:
-    def setup() -> Callable[[], object]:
-        warm_up()
-        rover, planning = RoverConfig(), PlanningConfig()
-        stream = _moving_sweeps()
-        planner: Planner | Replanner = Replanner(rover, planning) if incremental else Planner(rover, planning)
-        return _replay_stream(planner, stream)
-
-    return setup
-
-
 def _replay_stream(planner: Planner | Replanner | DStarPlanner,
                    stream: list[tuple[OccupancyGrid, Waypoint]]) -> Callable[[], object]:
     """Plan the first grid of ``stream`` untimed, then one grid (and start) per timed call."""
@@ -186,6 +165,68 @@ def _replay_stream(planner: Planner | Replanner | DStarPlanner,
         return planner.plan(grid, start, GOAL)
 
     return call
+
+
+PASSES = 3  # passes over a stream for the paired sweep cases
+
+
+def paired_times(stream: list[tuple[OccupancyGrid, Waypoint, tuple[float, float], float | None]],
+                 rover: RoverConfig, planning: PlanningConfig,
+                 passes: int = PASSES) -> dict[str, list[float]]:
+    """Each query of ``stream`` planned by a Replanner and by a scratch Planner back to back,
+    the order alternating call by call, ``passes`` times over with fresh planners (the first
+    query of a pass untimed). Timing the two on the same call cancels the drift of a shared
+    machine, which moved separate runs of one case by up to 1.5x here.
+
+    Returns ms samples under ``replan_sweep``, ``scratch_sweep`` (a sweep changed part of the
+    grid, the replanner's case), ``replan_new_field``, ``scratch_new_field`` (the replanner
+    saw a new field of obstacles and started over) and ``ratio_sweep`` (replan / scratch per
+    sweep call).
+    """
+    from marted.planning.planner import PlanningError
+
+    out: dict[str, list[float]] = {k: [] for k in ("replan_sweep", "scratch_sweep", "replan_new_field",
+                                                   "scratch_new_field", "ratio_sweep")}
+    calls = 0
+    for _ in range(passes):
+        replanner, scratch = Replanner(rover, planning), Planner(rover, planning)
+        for i, (grid, start, goal, yaw) in enumerate(stream):
+            took = [0.0, 0.0]
+            for k in ((0, 1) if calls % 2 else (1, 0)):
+                planner: Planner | Replanner = (replanner, scratch)[k]
+                t0 = time.perf_counter()
+                with contextlib.suppress(PlanningError):  # a query the mission saw fail too
+                    planner.plan(grid, start, goal, yaw)
+                took[k] = (time.perf_counter() - t0) * 1e3
+            calls += 1
+            if i == 0:
+                continue
+            kind = "new_field" if replanner.stats.rebuilt else "sweep"
+            out[f"replan_{kind}"].append(took[0])
+            out[f"scratch_{kind}"].append(took[1])
+            if kind == "sweep":
+                out["ratio_sweep"].append(took[0] / took[1])
+    return out
+
+
+@functools.cache
+def _paired(name: str) -> dict[str, list[float]]:
+    warm_up()
+    rover, planning = RoverConfig(), PlanningConfig()
+    if name == "moving":
+        stream = _moving_sweeps()
+    else:
+        stream = [(grid, START) for grid in _sweeps(name == "on_path")]
+    return paired_times([(grid, start, GOAL, None) for grid, start in stream], rover, planning)
+
+
+def _samples(name: str, key: str) -> Callable[[], Callable[[], object]]:
+    def setup() -> Callable[[], object]:
+        if name == "new_field":  # both streams that start over
+            return lambda: _paired("on_path")[key] + _paired("moving")[key]
+        return lambda: _paired(name)[key]
+
+    return setup
 
 
 class DStarPlanner:
@@ -252,18 +293,26 @@ CASES: list[BenchCase] = [
               note="295 x 151 x 8 states, tier 1 (reported)"),
     BenchCase("planning.boxed_3tiers_25mm", "ms", _boxed(0.025), repeats=20,
               note="boxed-in goal at 25 mm (reported)"),
-    BenchCase("planning.sweep_far_scratch_50mm", "ms", _stream(False, False), repeats=SWEEPS - 1,
-              note="each sweep adds a rock away from the path; plan from scratch"),
-    BenchCase("planning.sweep_far_replan_50mm", "ms", _stream(False, True), repeats=SWEEPS - 1,
+    BenchCase("planning.sweep_far_scratch_50mm", "ms", _samples("far", "scratch_sweep"), samples=True,
+              note="each sweep adds a rock away from the path; from scratch (timed paired with the next)"),
+    BenchCase("planning.sweep_far_replan_50mm", "ms", _samples("far", "replan_sweep"), samples=True,
               note="the same sweeps through the Replanner (maps patched, old path certified)"),
-    BenchCase("planning.sweep_on_path_scratch_50mm", "ms", _stream(True, False), repeats=SWEEPS - 1,
-              note="each sweep adds a rock on the current path; plan from scratch"),
-    BenchCase("planning.sweep_on_path_replan_50mm", "ms", _stream(True, True), repeats=SWEEPS - 1,
-              note="the same sweeps through the Replanner (maps patched, learned heuristic)"),
-    BenchCase("planning.sweep_moving_scratch_50mm", "ms", _moving(False), repeats=SWEEPS - 1,
+    BenchCase("planning.sweep_on_path_scratch_50mm", "ms", _samples("on_path", "scratch_sweep"), samples=True,
+              note="each sweep adds a rock on the current path; from scratch (paired with the next)"),
+    BenchCase("planning.sweep_on_path_replan_50mm", "ms", _samples("on_path", "replan_sweep"), samples=True,
+              note="the same sweeps through the Replanner (maps patched, turn field repaired)"),
+    BenchCase("planning.sweep_on_path_ratio", "x", _samples("on_path", "ratio_sweep"), samples=True,
+              note="replan / scratch time of each on-path sweep (< 1: the replanner is faster)"),
+    BenchCase("planning.sweep_moving_scratch_50mm", "ms", _samples("moving", "scratch_sweep"), samples=True,
               note="rover drives 4 states per sweep, a rock lands 30 states ahead on its path; scratch"),
-    BenchCase("planning.sweep_moving_replan_50mm", "ms", _moving(True), repeats=SWEEPS - 1,
-              note="the same drive through the Replanner (maps patched, learned heuristic)"),
+    BenchCase("planning.sweep_moving_replan_50mm", "ms", _samples("moving", "replan_sweep"), samples=True,
+              note="the same drive through the Replanner (maps patched, turn field repaired)"),
+    BenchCase("planning.sweep_moving_ratio", "x", _samples("moving", "ratio_sweep"), samples=True,
+              note="replan / scratch time of each sweep of the drive"),
+    BenchCase("planning.new_field_scratch_50mm", "ms", _samples("new_field", "scratch_new_field"), samples=True,
+              note="the streams' fresh layouts (the old field got too crowded to cross); scratch"),
+    BenchCase("planning.new_field_replan_50mm", "ms", _samples("new_field", "replan_new_field"), samples=True,
+              note="the same through the Replanner, which sees a new field and starts over"),
     BenchCase("planning.sweep_on_path_dstar_50mm", "ms", _dstar(False), repeats=SWEEPS - 1,
               note="the on-path sweeps through D* Lite, tier 1 (comparison; the Replanner uses A*)"),
     BenchCase("planning.sweep_moving_dstar_50mm", "ms", _dstar(True), repeats=SWEEPS - 1,

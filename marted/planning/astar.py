@@ -37,12 +37,20 @@ ray. ``T`` is an exact shortest-path distance over the lattice's moves, at least
 bound, so the distance bound plus the turn penalty times ``T`` is still consistent, and states
 it cannot route to the goal are never entered. It touches each reachable state once (about
 0.5 ms at 50 mm, what some 1 500 expansions cost) and cuts such searches by 5-30x.
-A replanner's :class:`HeuristicMemory` carries the field of a long search to the goal's next
-search (still admissible while cells only get blocked). Measured and kept out: keeping ``T``
-exact across sweeps (a dynamic shortest-path update, Ramalingam and Reps 1996, re-solved
-5 000-15 000 states for a rock on the path and cost more than a fresh field), and a field for
-every later search to a goal (it sped up long replans but slowed the many that expand a few
-hundred states, raising the median).
+A replanner's :class:`HeuristicMemory` keeps the field for the goal's later searches and
+*repairs* it (:func:`repair_turn_field`): after a sweep blocked cells, only a window round the
+changed cells and the start is solved again, exactly within the window, with each move out of
+it valued at the old field there (or the tabulated bound, where larger). The old values bound
+the new ones from below (cells were only blocked), so the result is again consistent and
+admissible; a window round a rock ahead costs some 20 000 states (0.2 ms) where a fresh field
+costs all 93 000 (0.8 ms), and it sees the rock's extra turns, which is what the search needed.
+Before any search to the goal ran long, the field repaired is one of zeros: the tabulated bound
+outside the window. Measured and kept out: keeping ``T`` exact across sweeps by a dynamic
+shortest-path update (Ramalingam and Reps 1996: it re-solved 5 000-15 000 states for a rock on
+the path at 0.7-3 ms, slower than a fresh field), a fresh field for every later search to a
+goal (the median replan rose, cheap ones paying 0.8 ms), and a short search on the field as it
+stood before repairing (ski rental: it lost more on the rocks that need a detour than it saved
+on those that do not).
 A replanner may pass a :class:`HeuristicMemory`: the heuristic is then the max of the above
 (with the distance bounds of earlier searches to the same goal) and the values learned by
 earlier searches (Adaptive A*); the max of consistent heuristics is consistent.
@@ -79,7 +87,16 @@ FIELD_STATES_PER_EXPANSION = 32
 # blocked since: a rock changes about 10 % once inflated, and a field a rock or two out of
 # date still sees most of the detours.
 STALE_SHARE = 0.2
+REPAIR_MARGIN = 8
+REPAIR_SHARE = 0.5
+_AS_IS, _REPAIRED, _FRESH = 0, 1, 2  # the turn field of a replan's attempts
 UNREACHABLE = np.iinfo(np.int64).max // 4
+# A learned value is stored as (epoch << EPOCH_SHIFT) | value and counts only while its epoch is
+# the memory's: forgetting is a new epoch, not a 0.75 MB memset or a fresh array (whose page
+# faults measured 0.1-0.2 ms a search). Costs stay far below 2**40 (1 km is 2e7 here).
+EPOCH_SHIFT = 40
+VALUE_MASK = (1 << EPOCH_SHIFT) - 1
+MAX_EPOCH = 1 << (62 - EPOCH_SHIFT)
 NO_ROUTE = 1 << 20  # a turn field's value where no lattice path reaches the goal
 _ZERO_CLASS = 16
 
@@ -168,15 +185,19 @@ def absorb_cost_to_go(dist_lb: Int64Array, to_go: Int64Array, floor: int, gr: in
 
 
 @njit(cache=True, nogil=True)
-def learn(learned: Int64Array, order: Int64Array, expansions: int, g: Int64Array, cost: int) -> None:
+def learn(learned: Int64Array, order: Int64Array, expansions: int, g: Int64Array, cost: int,
+          epoch: int) -> None:
     """Adaptive A* update after a search that reached the goal at ``cost``: every expanded state
     s gets h(s) = cost - g(s) (its g is final, and cost <= g(s) + h*(s), so this never exceeds the
-    true cost-to-goal; the updated heuristic stays consistent, Koenig and Likhachev 2005)."""
+    true cost-to-goal; the updated heuristic stays consistent, Koenig and Likhachev 2005).
+    Values are stored tagged with ``epoch`` (see :data:`EPOCH_SHIFT`)."""
+    tag = epoch << EPOCH_SHIFT
     for k in range(expansions):
         s = order[k]
         v = cost - g[s]
-        if v > learned[s]:
-            learned[s] = v
+        old = learned[s]
+        if (old >> EPOCH_SHIFT) != epoch or v > (old & VALUE_MASK):
+            learned[s] = tag | v
 
 
 @njit(cache=True, nogil=True)
@@ -394,12 +415,131 @@ def turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, goal_cell: int, gh
 
 
 @njit(cache=True, nogil=True)
+def repair_turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, t: Int32Array, pr0: int, pr1: int,
+                      pc0: int, pc1: int, goal_cell: int, gh: int, table: Int64Array) -> int:
+    """Recompute ``t`` (a turn field over the padded maps, see :func:`turn_field`) in place over
+    the window of padded rows [pr0, pr1) x columns [pc0, pc1), whose cells must all lie inside
+    the pad ring; returns the window's state count.
+
+    Inside, ``t`` becomes the fewest turns over these maps' moves that stay in the window and
+    end at the goal, or at a forward move out of the window valued at ``t`` there. When ``t``
+    outside is a consistent lower bound of the fewest turns (an older field, on maps that have
+    only lost free cells since), the result is one too: every move inside is solved exactly, a
+    move out of the window costs at least the difference by construction, and a move into it
+    too because the old values cannot exceed the new ones (they bound every route the window
+    solves). A rock then only costs the window around it, rather than a whole field.
+    """
+    off, side, up = _offsets(width)
+
+    def forward_ok(q: int, h: int) -> bool:  # the move out of cell q in heading h
+        if fwd[q] == 0 or fwd[q + off[h]] == 0:
+            return False
+        return (h & 1) == 0 or (fwd[q + side[h]] != 0 and fwd[q + up[h]] != 0)
+
+    rows_w = pr1 - pr0
+    cols_w = pc1 - pc0
+    n = rows_w * cols_w * 8
+    # Exits: a forward move from a border cell of the window to a cell outside it.
+    exits = 2 * (rows_w + cols_w) * 8 + 8
+    exit_s = np.empty(exits, dtype=np.int64)
+    exit_l = np.empty(exits, dtype=np.int64)
+    nexit = 0
+    g_r = goal_cell // width
+    g_c = goal_cell - g_r * width
+    ge = gh if gh >= 0 else 8
+    for r in range(pr0, pr1):
+        for c in range(pc0, pc1):
+            q = r * width + c
+            for h in range(8):
+                t[q * 8 + h] = NO_ROUTE
+    for r in range(pr0, pr1):
+        for c in range(pc0, pc1):
+            if pr0 < r < pr1 - 1 and pc0 < c < pc1 - 1:
+                continue
+            q = r * width + c
+            for h in range(8):
+                nr = r + DY[h]
+                nc = c + DX[h]
+                if pr0 <= nr < pr1 and pc0 <= nc < pc1:
+                    continue
+                if not forward_ok(q, h):
+                    continue
+                # The exit's value: the field there, or the tabulated turn bound where larger
+                # (both are consistent lower bounds; a field of zeros is the bound alone).
+                v = max(t[(q + off[h]) * 8 + h],
+                        table[h, displacement_class(g_c - nc, g_r - nr), ge])
+                if v < NO_ROUTE:
+                    exit_s[nexit] = q * 8 + h
+                    exit_l[nexit] = v
+                    nexit += 1
+    if pr0 <= g_r < pr1 and pc0 <= g_c < pc1:
+        for h in range(8):
+            if gh < 0 or h == gh:
+                exit_s[nexit] = goal_cell * 8 + h
+                exit_l[nexit] = 0
+                nexit += 1
+    inside = np.zeros(fwd.shape[0], dtype=np.uint8)  # a mask: no division in the ray loop
+    for r in range(pr0, pr1):
+        inside[r * width + pc0:r * width + pc1] = 1
+    by_level = np.argsort(exit_l[:nexit], kind="mergesort")
+    cur = np.empty(n, dtype=np.int64)
+    seeds = np.empty(2 * n + exits, dtype=np.int64)
+    nseed = 0
+    k = 0
+    level = exit_l[by_level[0]] if nexit > 0 else 0
+    while nseed > 0 or k < nexit:
+        while k < nexit and exit_l[by_level[k]] == level:
+            seeds[nseed] = exit_s[by_level[k]]
+            nseed += 1
+            k += 1
+        ncur = 0
+        for i in range(nseed):
+            s = seeds[i]
+            if t[s] <= level:
+                continue
+            h = s & 7
+            step = off[h] * 8
+            p = s >> 3
+            # Every state of the window that drives straight into s shares its level.
+            while True:
+                t[s] = level
+                cur[ncur] = s
+                ncur += 1
+                q = p - off[h]
+                if inside[q] == 0 or not forward_ok(q, h):
+                    break
+                s -= step
+                p = q
+                if t[s] <= level:
+                    break
+        nseed = 0
+        for i in range(ncur):
+            s = cur[i]
+            if fwd[s >> 3] != 0 and turn[s >> 3] != 0:
+                base = s & ~7
+                h = s & 7
+                a = base + ((h + 1) & 7)
+                b = base + ((h + 7) & 7)
+                if t[a] > level + 1:
+                    seeds[nseed] = a
+                    nseed += 1
+                if t[b] > level + 1:
+                    seeds[nseed] = b
+                    nseed += 1
+        level += 1
+        if nseed == 0 and k < nexit:
+            level = max(level, exit_l[by_level[k]])
+    return n
+
+
+@njit(cache=True, nogil=True)
 def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Array,
            cost_diag: Int64Array, turn_cost: int, sr: int, sc: int, sh: int,
            gr: int, gc: int, gh: int, table: Int64Array, g: Int64Array, parent: Int64Array,
            seen: Int32Array, closed: Int32Array, stamp: int, to_go: Int64Array,
-           complete: bool, dist_lb: Int64Array, learned: Int64Array, turns: Int32Array,
-           turn_width: int, order: Int64Array, max_expansions: int) -> tuple[int, int, Int64Array]:
+           complete: bool, dist_lb: Int64Array, learned: Int64Array, learn_epoch: int,
+           turns: Int32Array, turn_width: int, order: Int64Array,
+           max_expansions: int) -> tuple[int, int, Int64Array]:
     """A* from (sr, sc, sh) to the goal cell (gr, gc) at heading gh (-1: any).
 
     ``g``, ``parent``, ``seen`` and ``closed`` are workspace arrays of one entry a state, reused
@@ -485,7 +625,10 @@ def search(fwd_free: UInt8Array, turn_free: UInt8Array, cost_straight: Int64Arra
         base = dist_lb[r, c] + turn_cost * bound
         # The max of two consistent heuristics is consistent (Adaptive A*: ``learned`` holds
         # g(goal) - g(s) from earlier searches to this goal, 0 where nothing was learned).
-        return int(max(base, learned[sv]))
+        lv = learned[sv]
+        if (lv >> EPOCH_SHIFT) == learn_epoch:
+            base = max(base, lv & VALUE_MASK)
+        return int(base)
 
     s0 = (sr * cols + sc) * 8 + sh
     g[s0] = 0
@@ -599,16 +742,18 @@ class HeuristicMemory:
     ``learned[state]`` is g(goal) - g(state) from the searches that expanded the state, and
     ``dist_lb[cell]`` the max of every cost-to-go bound computed (see
     :func:`absorb_cost_to_go`). Both stay admissible and consistent while cells only get blocked
-    or dearer: the owner must drop the memory when any cell of the maps gets freer or cheaper,
+    or dearer: the owner must :meth:`forget` when any cell of the maps gets freer or cheaper,
     or the goal state changes. The start may move freely (every value is a bound to the goal).
 
-    ``turns`` is the last :func:`turn_field` computed toward this goal (None: no search to it
-    has run long), with the padded maps it is exact for. On maps that only lost free cells it
-    stays admissible and consistent (every path of the new lattice exists in the old one, and
-    a shortest-path distance obeys the triangle inequality over every move it has), so the next
-    search uses it at once, skipping the short first attempt that a search to this goal has
-    already been seen to outrun; it is computed afresh once ``STALE_SHARE`` of the cells have
-    been blocked since.
+    ``turns`` is the turn field toward this goal (None: none yet): computed by a search that
+    ran long, then repaired by each later search round the cells blocked since
+    (``turn_maps``, the padded maps it is consistent for). It is computed afresh once
+    ``STALE_SHARE`` of the cells have been blocked since the last fresh one (``field_maps``),
+    or when a search on it runs long. ``search_maps`` are the padded maps of the last search,
+    which tell a replan what changed.
+
+    Forgetting (:meth:`forget`) starts a new ``epoch``: learned values are stored tagged with
+    theirs and count only in their own, so nothing is cleared or reallocated.
     """
 
     def __init__(self, shape: tuple[int, int], goal: tuple[int, int, int]) -> None:
@@ -617,25 +762,50 @@ class HeuristicMemory:
         self.learned = np.zeros(shape[0] * shape[1] * 8, dtype=np.int64)
         self.dist_lb = np.zeros(shape, dtype=np.int64)
         self.searches = 0  # searches that taught this memory
+        self.cleared = True
+        self.epoch = 1  # learned values of other epochs are forgotten (0: the workspace's none)
         self.turns: Int32Array | None = None
         self.turn_maps: tuple[UInt8Array, UInt8Array] | None = None  # padded Forward, Turn
+        self.field_maps: tuple[UInt8Array, UInt8Array] | None = None  # those of the last fresh field
+        self.field_repairs = 0  # searches that repaired ``turns`` in a window
+        self.search_maps: tuple[UInt8Array, UInt8Array] | None = None  # padded maps of the last search
         self.field_reuses = 0  # searches that used ``turns`` without computing it
 
     def fits(self, shape: tuple[int, int], goal: tuple[int, int, int]) -> bool:
         return self.shape == shape and self.goal == goal
 
     def forget(self, goal: tuple[int, int, int]) -> None:
-        """Everything learned, for ``goal`` on maps of the same shape. The arrays are kept and
-        zeroed: a fresh 0.75 MB array pays a page fault on each page first touched, which
-        measured 0.1-0.2 ms a search."""
+        """Everything learned, for ``goal`` on maps of the same shape (the arrays are kept: the
+        learned values by a new epoch, the small distance bound zeroed)."""
         self.goal = goal
-        self.learned.fill(0)
-        self.dist_lb.fill(0)
+        self.epoch += 1
+        if self.epoch >= MAX_EPOCH:  # some 8 million forgets: clear once and count again
+            self.learned.fill(0)
+            self.epoch = 1
+        self.cleared = False  # dist_lb is zeroed when next used (a replanner forgets every tier)
         self.searches = 0
-        self.to_go = None
         self.turns = None
         self.turn_maps = None
+        self.field_maps = None
+        self.field_repairs = 0
+        self.search_maps = None
         self.field_reuses = 0
+
+
+def _repair_window(changed: Int64Array, width: int, rows_p: int, sr: int,
+                   sc: int) -> tuple[int, int, int, int] | None:
+    """The padded box (rows, then columns, half-open) of the changed cells and the start,
+    grown by ``REPAIR_MARGIN``; None when it covers more than ``REPAIR_SHARE`` of the cells (a
+    fresh field then costs about as much)."""
+    pr = changed // width
+    pc = changed - pr * width
+    pr0 = max(1, min(int(pr.min()), sr + 1) - REPAIR_MARGIN)
+    pr1 = min(rows_p - 1, max(int(pr.max()), sr + 1) + 1 + REPAIR_MARGIN)
+    pc0 = max(1, min(int(pc.min()), sc + 1) - REPAIR_MARGIN)
+    pc1 = min(width - 1, max(int(pc.max()), sc + 1) + 1 + REPAIR_MARGIN)
+    if (pr1 - pr0) * (pc1 - pc0) > REPAIR_SHARE * (rows_p - 2) * (width - 2):
+        return None
+    return pr0, pr1, pc0, pc1
 
 
 def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array,
@@ -655,6 +825,11 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
     used is consistent, so the optimum is the same either way.
     With ``memory`` (for this goal, on maps that only got more blocked or dearer since it was
     taught) the heuristic also uses what earlier searches learned, and this search teaches it.
+    A later search of the memory's goal (a replan) skips the short first attempt: it repairs
+    the memory's turn field round what changed since the last search (see the module notes)
+    and searches on it at once, with a fresh field only when that runs long; the full
+    cost-to-go is not recomputed (the field carries the detours, and the memory's distance
+    bounds from earlier searches stay valid).
     Returns (cost or -1, expansions over both attempts, states, enclosed): ``enclosed`` when
     no cell route at all joins start and goal.
     """
@@ -672,54 +847,89 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
     stamp = ws.next_stamp(rows * cols * 8)
     if memory is None:
         dist_lb = np.zeros((rows, cols), dtype=np.int64)
-        learned = ws.no_learning
+        learned, epoch = ws.no_learning, 0
     else:
+        if not memory.cleared:
+            memory.dist_lb.fill(0)
+            memory.cleared = True
         dist_lb = memory.dist_lb
-        learned = memory.learned
+        # Nothing is learned before the first search of an epoch: read the workspace's zeros
+        # (a cache-warm array) rather than the memory's.
+        learned, epoch = (memory.learned, memory.epoch) if memory.searches > 0 else (ws.no_learning, 0)
     absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
     width = cols + 2
     cap = (quick_expansions if quick_expansions is not None
            else max(QUICK_EXPANSIONS, rows * cols * 8 // FIELD_STATES_PER_EXPANSION))
-    if memory is not None and memory.turns is not None:
-        # An earlier search to this goal ran long: search with the turn field at once.
+    if memory is not None and memory.searches > 0 and memory.search_maps is not None:
+        # A replan of this goal: the field is brought up to these maps around what changed
+        # since the last search (a field of zeros, the tabulated bound alone, when no search to
+        # the goal has run long), then searched at once.
         fwd_p, turn_p = pad(fwd_free), pad(turn_free)
+        if memory.turns is None:
+            memory.turns = np.zeros(fwd_p.shape[0] * 8, dtype=np.int32)
+            memory.turn_maps = memory.search_maps
+            memory.field_maps = None
         old_fwd, old_turn = memory.turn_maps  # type: ignore[misc]
         if (fwd_p > old_fwd).any() or (turn_p > old_turn).any():
             raise ValueError("heuristic memory used on maps with cells freed since it was taught")
-        if not exact:
-            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
-            if dist[sr, sc] < 0:
-                return -1, 0, np.empty(0, dtype=np.int64), True
-            absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
-        fresh_field = (np.count_nonzero(old_fwd != fwd_p) + np.count_nonzero(old_turn != turn_p)
-                       > STALE_SHARE * rows * cols)
+        fresh_field = False
+        if memory.field_maps is not None:
+            field_fwd, field_turn = memory.field_maps
+            fresh_field = (np.count_nonzero(field_fwd != fwd_p) + np.count_nonzero(field_turn != turn_p)
+                           > STALE_SHARE * rows * cols)
+        changed = np.flatnonzero((old_fwd != fwd_p) | (old_turn != turn_p))
+        window = None if fresh_field or changed.size == 0 else _repair_window(changed, width, rows + 2, sr, sc)
+        # The field repaired around the change (measured: repairing at once beats a short
+        # search on the field as it was first, which only pays where the change needs no
+        # detour), or as it is when nothing changed; fresh when either runs long.
+        stages = (_FRESH,) if fresh_field else (_REPAIRED, _FRESH) if window is not None else (_AS_IS, _FRESH)
         total = 0
-        while True:
-            if fresh_field:
-                memory.turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
+        for k, stage in enumerate(stages):
+            if stage == _REPAIRED:
+                pr0, pr1, pc0, pc1 = window  # type: ignore[misc]
+                repair_turn_field(fwd_p, turn_p, width, memory.turns, pr0, pr1, pc0, pc1,
+                                  (gr + 1) * width + gc + 1, goal[2], TURN_BOUND)
                 memory.turn_maps = (fwd_p, turn_p)
+                memory.field_repairs += 1
+            elif stage == _FRESH:
+                if not exact:
+                    # The full cost-to-go first, as a fresh plan has it by now: an enclosed goal
+                    # (a rock that closed the only way) then fails without a field.
+                    dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
+                    if dist[sr, sc] < 0:
+                        return -1, total, np.empty(0, dtype=np.int64), True
+                    absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+                    exact = True
+                memory.turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
+                memory.turn_maps = memory.field_maps = (fwd_p, turn_p)
+                fresh_field = True
+            if k > 0:
+                stamp = ws.next_stamp(rows * cols * 8)
+            limit = -1 if stage == _FRESH else cap
             cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                          sr, sc, start[2], gr, gc, goal[2],
                                          TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
-                                         dist, complete, dist_lb, learned, memory.turns, width, ws.order,
-                                         -1 if fresh_field else cap)
+                                         dist, complete, dist_lb, learned, epoch, memory.turns, width, ws.order,
+                                         limit)
             total += int(spent)
             if cost != CAPPED:
                 break
-            # The rocks since made the field too weak here (a search that cannot succeed any
-            # more must otherwise exhaust the lattice; a fresh field proves it at once).
-            fresh_field = True
-            stamp = ws.next_stamp(rows * cols * 8)
         if not fresh_field:
             memory.field_reuses += 1
         if cost >= 0:
-            learn(memory.learned, ws.order, int(spent), ws.g, int(cost))
+            learn(memory.learned, ws.order, int(spent), ws.g, int(cost), memory.epoch)
             memory.searches += 1
+            memory.search_maps = (fwd_p, turn_p)
+        elif not exact:
+            # Tell an enclosed goal apart from a lattice without a path, as a fresh plan does.
+            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
+            if dist[sr, sc] < 0:
+                return -1, total, np.empty(0, dtype=np.int64), True
         return int(cost), total, states, False
     cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                  sr, sc, start[2], gr, gc, goal[2],
                                  TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
-                                 dist, complete, dist_lb, learned, ws.no_turns, width, ws.order, cap)
+                                 dist, complete, dist_lb, learned, epoch, ws.no_turns, width, ws.order, cap)
     total = int(spent)
     if cost == CAPPED:
         if not exact:
@@ -730,16 +940,18 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
         fwd_p, turn_p = pad(fwd_free), pad(turn_free)
         turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
         if memory is not None:
-            memory.turns, memory.turn_maps = turns, (fwd_p, turn_p)
+            memory.turns = turns
+            memory.turn_maps = memory.field_maps = (fwd_p, turn_p)
         stamp = ws.next_stamp(rows * cols * 8)
         cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                      sr, sc, start[2], gr, gc, goal[2],
                                      TURN_BOUND, ws.g, ws.parent, ws.seen, ws.closed, stamp,
-                                     dist, complete, dist_lb, learned, turns, width, ws.order, -1)
+                                     dist, complete, dist_lb, learned, epoch, turns, width, ws.order, -1)
         total += int(spent)
     if memory is not None and cost >= 0:
-        learn(memory.learned, ws.order, int(spent), ws.g, int(cost))
+        learn(memory.learned, ws.order, int(spent), ws.g, int(cost), memory.epoch)
         memory.searches += 1
+        memory.search_maps = (pad(fwd_free), pad(turn_free))
     return int(cost), total, states, False
 
 

@@ -29,15 +29,20 @@ from marted.messages import Cell, OccupancyGrid, Waypoint
 from marted.planning.astar import (
     ANY_HEADING,
     STRAIGHT,
+    TURN_BOUND,
     HeuristicMemory,
     SearchWorkspace,
     displacement_class,
+    pad,
     plan_search,
+    repair_turn_field,
+    turn_field,
 )
 from marted.planning.smooth import line_free, shortcut, turn_cells
 from marted.planning.tiers import TIERS, TierMaps, build_tier_maps
 
 _STEP_RAD = math.pi / 4.0
+_MAX_CELL = int(max(Cell))
 # Heading changes below this are steering corrections on a leg (e.g. from the start point to
 # the next cell centre), not turns in place.
 TURN_MIN_RAD = math.radians(1.0)
@@ -107,8 +112,8 @@ def check_grid(grid: OccupancyGrid) -> None:
         raise GridError("grid cells must be a non-empty 2-D array")
     if cells.dtype != np.uint8:
         raise GridError(f"grid cells must be uint8, got {cells.dtype}")
-    if int(cells.max()) > max(Cell):
-        raise GridError(f"grid cell value {int(cells.max())} is not a Cell class (0..{max(Cell)})")
+    if int(cells.max()) > _MAX_CELL:
+        raise GridError(f"grid cell value {int(cells.max())} is not a Cell class (0..{_MAX_CELL})")
     if not (math.isfinite(grid.resolution_m) and grid.resolution_m > 0.0):
         raise GridError(f"grid resolution must be finite and > 0, got {grid.resolution_m!r}")
     if not (math.isfinite(grid.origin_x_m) and math.isfinite(grid.origin_y_m)):
@@ -164,8 +169,10 @@ def search_tier(maps: TierMaps, start_rc: tuple[int, int], start_yaw_rad: float,
     if memories is not None:
         shape = (fwd.shape[0], fwd.shape[1])
         memory = memories.get(tier)
-        if memory is None or not memory.fits(shape, (gr, gc, gh)):
+        if memory is None or memory.shape != shape:
             memory = memories[tier] = HeuristicMemory(shape, (gr, gc, gh))
+        elif not memory.fits(shape, (gr, gc, gh)):
+            memory.forget((gr, gc, gh))
     cost, expansions, states, enclosed = plan_search(workspace, fwd, maps.turn_free.view(np.uint8),
                                                      maps.cost_straight, maps.cost_diag, turn_cost,
                                                      (sr, sc, sh), (gr, gc, gh), memory=memory)
@@ -325,4 +332,7 @@ def warm_up() -> None:
     costs = np.full((4, 4), STRAIGHT, dtype=np.int64)
     plan_search(SearchWorkspace(), free, free, costs, costs * 1414 // 1000, STRAIGHT, (0, 0, 0), (3, 2, -1),
                 quick_expansions=0)
+    padded = pad(free)
+    repair_turn_field(padded, padded, 6, turn_field(padded, padded, 6, 3 * 6 + 4, -1), 1, 3, 1, 3, 3 * 6 + 4, -1,
+                      TURN_BOUND)
     displacement_class(1, 2)

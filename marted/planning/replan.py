@@ -16,30 +16,26 @@ last answer. On a new grid of the same geometry it
    reachable and still a lower bound); the smoothing is redone on the new maps. Otherwise it
    searches again on the patched maps, skipping the tiers that failed last time and whose
    maps gained no free or cheaper cells (they must fail again).
-3. searches with each tier's :class:`~marted.planning.astar.HeuristicMemory` (Adaptive A*,
-   Koenig and Likhachev 2005): after a search to goal G every expanded state s learns
-   h(s) = g(G) - g(s), and the per-cell cost-to-go bounds are kept as a running max. Both stay
-   consistent while cells only get blocked or dearer, and do not depend on the start, which
-   suits the daemon's pattern (start moving along the old path, goal fixed). A tier's memory is
-   dropped when its maps gain any free or cheaper cell (a cheaper move could make a learned
-   value overestimate) or when the goal state changes.
+3. searches with each tier's :class:`~marted.planning.astar.HeuristicMemory`: Adaptive A*
+   (Koenig and Likhachev 2005: after a search to goal G every expanded state s learns
+   h(s) = g(G) - g(s)), the per-cell cost-to-go bounds as a running max, and the turn field
+   of :mod:`~marted.planning.astar`, repaired in a window round the cells blocked since the
+   last search and the start. All stay consistent while cells only get blocked or dearer and
+   do not depend on the start, which suits the daemon's pattern (start moving along the old
+   path, goal fixed). A tier's memory is forgotten (a new epoch: nothing is reallocated) when
+   its maps gain any free or cheaper cell (a cheaper move could make a kept value
+   overestimate), when the goal state changes, or on a new field.
 
-Why this option: it keeps the A* (optimality, tie-breaking, tiers) unchanged and costs two
+Why this option: it keeps the A* (optimality, tie-breaking, tiers) unchanged and costs a few
 arrays per tier. D* Lite over the same lattice (:mod:`marted.planning.dstar`, exact, kept with
 its bench cases for comparison) was measured on the same streams and is 4-5x slower than this
-(see that module). This option's limit, measured on the bench streams: with the 2 m turn
-penalty a rock on the path forces extra turns the turn bound cannot foresee, so every state
-within that slack of the old route is expanded again whatever heuristic is reused (learned
-values near the start equal the old, now too low, costs; in the median replan of the moving
-stream about 90 % of the expansions have f below the new optimum, so stopping early on the
-intact rest of the old path saves little); the learned values save expansions mainly behind
-the rock and when the start only moved (see tests/unit/planning/test_replan_adaptive.py). A
-replan with a rock on the path therefore costs about what a fresh plan does, less the map
-rebuild. What does see the extra turns is the turn field (:func:`~marted.planning.astar.turn_field`),
-which any search computes once it runs long (fresh or replan alike) and which the memory then
-carries to the next search of the goal (see that module's notes). A grid differing in more
-than ``NEW_FIELD_SHARE`` of its cells is a new field: the replanner starts over, as a fresh
-plan does.
+(see that module). With the 2 m turn penalty, a rock on the path forces extra turns that no
+distance or learned bound foresees: a fresh plan expands every state within that slack before
+it gives up and computes the turn field (0.8 ms), while a replan repairs the field round the
+rock (about 0.2 ms) and searches a few hundred states. Learned values save expansions mainly
+behind the rock and when the start only moved (see tests/unit/planning/test_replan_adaptive.py).
+A grid differing from the last one in more than ``NEW_FIELD_SHARE`` of its cells is a new
+field: the replanner starts over, as a fresh plan does.
 
 Either way the answer has the cost and tier a fresh plan on the new grid has.
 """
@@ -219,6 +215,7 @@ class Replanner:
         self.planning = planning
         self._maps: dict[int, tuple[OccupancyGrid, TierMaps]] = {}
         self._query: _Query | None = None
+        self._grid: OccupancyGrid | None = None  # the last grid planned on
         self._result: PlanResult | None = None
         self._failures: dict[int, TierOutcome] = {}
         self.stats = ReplanStats(0, 0, True, False)
@@ -236,8 +233,8 @@ class Replanner:
         check_grid(grid)
         query = _Query(start, goal_xy, goal_yaw_rad)
         cached = {t: v for t, v in self._maps.items() if self._same_geometry(v[0], grid)}
-        if cached and any(np.count_nonzero(v[0].cells != grid.cells) > NEW_FIELD_SHARE * grid.cells.size
-                          for v in cached.values()):
+        if cached and self._grid is not None and np.count_nonzero(
+                self._grid.cells != grid.cells) > NEW_FIELD_SHARE * grid.cells.size:
             # A new field of obstacles, not a sweep's update: start over as a fresh plan does
             # (diffing, patching and the reuse checks would only add to a rebuild).
             cached = {}
@@ -245,7 +242,8 @@ class Replanner:
         updated: dict[int, TierMaps] = {}
         relaxed: dict[int, bool] = {}  # tier -> some cell got freer or cheaper since its cached maps
         if rebuilt:
-            self._memories = {}
+            for memory in self._memories.values():
+                memory.forget(memory.goal)
         counts = {"changed": 0 if cached else int(grid.cells.size), "windows": 0, "patched": 0}
         diffs: dict[int, tuple[int, list[tuple[int, int, int, int]]]] = {}
 
@@ -278,9 +276,9 @@ class Replanner:
                 else:
                     updated[tier] = build_tier_maps(grid, tier, self.rover, self.planning)
                     relaxed[tier] = True
-                if relaxed[tier]:
-                    # A cheaper move can make learned heuristic values overestimate.
-                    self._memories.pop(tier, None)
+                if relaxed[tier] and tier in self._memories:
+                    # A cheaper move can make learned values (and the turn field) overestimate.
+                    self._memories[tier].forget(self._memories[tier].goal)
             return updated[tier]
 
         def is_relaxed(tier: int) -> bool:
@@ -308,20 +306,22 @@ class Replanner:
         failures: dict[int, TierOutcome] = {}
         known: dict[int, TierOutcome] = {}
         if result is None:
-            taught = {t: (m, m.searches) for t, m in self._memories.items() if m.searches > 0}
+            taught = {t: (m.epoch, m.searches) for t, m in self._memories.items() if m.searches > 0}
             # A tier that failed for this request still fails if none of its cells got freer
             # or cheaper: infeasibility only grows as free sets shrink.
             known = {t: f for t, f in self._failures.items()
                      if query == self._query and t in cached and not is_relaxed(t)}
             result = plan_over_tiers(grid, maps_of, start, goal_xy, goal_yaw_rad, self.planning,
                                      self.workspace, known, failures, self._memories)
-            learned = sum(1 for t, (m, n) in taught.items() if self._memories.get(t) is m and m.searches > n)
+            learned = sum(1 for t, (e, n) in taught.items()
+                          if self._memories[t].epoch == e and self._memories[t].searches > n)
         elif last is not None:
             failures = {t: f for t, f in self._failures.items() if t < last.tier}
         if rebuilt:
             self._maps = {}
         self._maps.update({t: (grid, m) for t, m in updated.items()})
         self._query = query
+        self._grid = grid
         self._result = result
         self._failures = failures
         self.stats = ReplanStats(counts["changed"], counts["windows"], rebuilt, reused, len(known), learned,

@@ -10,7 +10,15 @@ from lattice_reference import dijkstra
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid, Waypoint
-from marted.planning.astar import DIAGONAL, STRAIGHT, HeuristicMemory, SearchWorkspace, run_search
+from marted.planning.astar import (
+    DIAGONAL,
+    EPOCH_SHIFT,
+    MAX_EPOCH,
+    STRAIGHT,
+    HeuristicMemory,
+    SearchWorkspace,
+    run_search,
+)
 from marted.planning.layout import random_rmc_layout
 from marted.planning.planner import Planner, PlanningError
 from marted.planning.replan import Replanner
@@ -109,6 +117,44 @@ def test_a_memory_for_another_goal_is_rejected():
         run_search(SearchWorkspace(), fwd, fwd, cs, cd, 100, (0, 0, 0), (4, 5, -1), memory=memory)
 
 
+def test_a_forgotten_memory_keeps_no_value_of_its_old_goal():
+    """Forgetting is a new epoch, not a cleared array: values learned toward a far goal (too high
+    for a near one) must not count in searches toward the new goal."""
+    rng = np.random.default_rng(9)
+    ws = SearchWorkspace()
+    checked = 0
+    while checked < 30:
+        rows, cols = 16, 24
+        fwd = rng.random((rows, cols)) > 0.1
+        fwd[1, 1] = fwd[rows - 2, cols - 2] = True
+        u8 = fwd.view(np.uint8)
+        cs = np.full((rows, cols), STRAIGHT, dtype=np.int64)
+        cd = np.full((rows, cols), DIAGONAL, dtype=np.int64)
+        far = (rows - 2, cols - 2, -1)
+        memory = HeuristicMemory((rows, cols), far)
+        cost, _, states = run_search(ws, u8, u8, cs, cd, 2000, (1, 1, 0), far, memory=memory)
+        if cost < 0 or len(states) < 12:
+            continue
+        cell = int(states[len(states) // 2]) // 8
+        near = (cell // cols, cell % cols, -1)
+        memory.forget(near)
+        fresh = run_search(SearchWorkspace(), u8, u8, cs, cd, 2000, (1, 1, 0), near)
+        first = run_search(ws, u8, u8, cs, cd, 2000, (1, 1, 0), near, memory=memory)
+        again = run_search(ws, u8, u8, cs, cd, 2000, (1, 1, 0), near, memory=memory)
+        assert first[0] == again[0] == fresh[0] == dijkstra(fwd, fwd, cs, cd, 2000, (1, 1, 0), near)
+        assert first[1] == fresh[1]  # nothing learned counts before the first search of an epoch
+        # Values of an old epoch anywhere (here random, far above any true cost) count for nothing.
+        old_epoch = memory.epoch - 1
+        stale = (old_epoch << EPOCH_SHIFT) | rng.integers(10**5, 10**7, size=memory.learned.size)
+        untaught = memory.learned >> EPOCH_SHIFT != memory.epoch
+        memory.learned[untaught] = stale[untaught]
+        other = (int(rng.integers(rows)), int(rng.integers(cols)), int(rng.integers(8)))
+        if fwd[other[:2]]:
+            assert (run_search(ws, u8, u8, cs, cd, 2000, other, near, memory=memory)[0]
+                    == dijkstra(fwd, fwd, cs, cd, 2000, other, near))
+        checked += 1
+
+
 def sweep(grid, rng, path, free_again):
     """A new sweep: rocks on the path ahead, sometimes cells seen FREE (unknown or old rocks)."""
     cells = grid.cells.copy()
@@ -160,3 +206,11 @@ def test_replan_equals_a_fresh_plan_with_a_moving_start_and_cells_freed_again():
         grid = sweep(grid, rng, a.lattice, free_again)
         freed += free_again
     assert compared >= 30 and learned >= 10 and freed >= 5
+
+
+def test_the_epoch_count_wraps_by_clearing_the_learned_values():
+    memory = HeuristicMemory((4, 5), (3, 4, -1))
+    memory.learned[:] = (memory.epoch << EPOCH_SHIFT) | 7
+    memory.epoch = MAX_EPOCH - 1
+    memory.forget((0, 0, -1))
+    assert memory.epoch == 1 and not memory.learned.any() and memory.goal == (0, 0, -1)

@@ -7,7 +7,20 @@ from lattice_reference import dijkstra
 from test_astar import path_cost, random_case
 
 from marted.config import PlanningConfig, RoverConfig
-from marted.planning.astar import NO_ROUTE, STRAIGHT, SearchWorkspace, pad, run_search, turn_field
+from marted.planning import astar
+from marted.planning.astar import (
+    DIAGONAL,
+    NO_ROUTE,
+    STRAIGHT,
+    TURN_BOUND,
+    HeuristicMemory,
+    SearchWorkspace,
+    displacement_class,
+    pad,
+    repair_turn_field,
+    run_search,
+    turn_field,
+)
 from marted.planning.layout import random_rmc_layout
 from marted.planning.planner import lattice_heading, locate
 from marted.planning.tiers import build_tier_maps
@@ -111,3 +124,190 @@ def test_the_field_cuts_a_detour_search_and_keeps_its_cost():
                          quick_expansions=0)
     assert plain[0] == fielded[0] > 0
     assert fielded[1] < plain[1] / 3, (fielded[1], plain[1])
+
+
+def _random_maps(rng, rows, cols):
+    fwd = rng.random((rows, cols)) > rng.uniform(0.05, 0.3)
+    turn = fwd & (rng.random((rows, cols)) > rng.uniform(0.0, 0.6))
+    return fwd, turn
+
+
+def _blocked_more(rng, fwd, turn, keep):
+    """The maps after a sweep: some cells blocked, some only lost their Turn bit."""
+    fwd2 = fwd & ~(rng.random(fwd.shape) < 0.15)
+    turn2 = turn & fwd2 & ~(rng.random(fwd.shape) < 0.1)
+    fwd2[keep] = fwd[keep]
+    turn2[keep] = turn[keep] & fwd2[keep]
+    return fwd2, turn2
+
+
+def windowed_reference(fwd, turn, outside, r0, r1, c0, c1, gr, gc, gh):
+    """Reference for repair_turn_field: a fixed point of T(s) = min(T(forward), T(turn) + 1) over
+    the window's states, where a forward move out of the window is worth max(outside value,
+    tabulated bound) there; values outside are ``outside`` unchanged (padded coordinates)."""
+    t = outside.copy()
+    t[r0:r1, c0:c1, :] = NO_ROUTE
+    ge = gh if gh >= 0 else 8
+    if r0 <= gr < r1 and c0 <= gc < c1:
+        for h in range(8):
+            if gh < 0 or h == gh:
+                t[gr, gc, h] = 0
+    changed = True
+    while changed:
+        changed = False
+        for r in range(r0, r1):
+            for c in range(c0, c1):
+                if not fwd[r, c]:
+                    continue
+                for h in range(8):
+                    best = t[r, c, h]
+                    nr, nc = r + DY[h], c + DX[h]
+                    if fwd[nr, nc] and (h % 2 == 0 or (fwd[r, nc] and fwd[nr, c])):
+                        if r0 <= nr < r1 and c0 <= nc < c1:
+                            best = min(best, t[nr, nc, h])
+                        else:
+                            bound = TURN_BOUND[h, displacement_class(gc - nc, gr - nr), ge]
+                            best = min(best, max(int(outside[nr, nc, h]), int(bound)))
+                    if turn[r, c]:
+                        best = min(best, t[r, c, (h + 1) % 8] + 1, t[r, c, (h + 7) % 8] + 1)
+                    if best < t[r, c, h]:
+                        t[r, c, h] = best
+                        changed = True
+    return t
+
+
+def test_a_repair_over_the_whole_grid_equals_a_fresh_field():
+    rng = np.random.default_rng(11)
+    for trial in range(150):
+        rows, cols = (int(v) for v in rng.integers(3, 14, size=2))
+        fwd, turn = _random_maps(rng, rows, cols)
+        gr, gc, gh = int(rng.integers(rows)), int(rng.integers(cols)), int(rng.integers(-1, 8))
+        fwd[gr, gc] = True
+        width = cols + 2
+        goal_cell = (gr + 1) * width + gc + 1
+        old = turn_field(pad(fwd.view(np.uint8)), pad(turn.view(np.uint8)), width, goal_cell, gh)
+        fwd2, turn2 = _blocked_more(rng, fwd, turn, (gr, gc))
+        fp, tp = pad(fwd2.view(np.uint8)), pad(turn2.view(np.uint8))
+        repaired = old.copy()
+        n = repair_turn_field(fp, tp, width, repaired, 1, rows + 1, 1, cols + 1, goal_cell, gh, TURN_BOUND)
+        assert n == rows * cols * 8
+        assert np.array_equal(repaired, turn_field(fp, tp, width, goal_cell, gh)), trial
+
+
+def test_a_repaired_window_solves_its_states_exactly_from_the_values_at_its_exits():
+    rng = np.random.default_rng(12)
+    for trial in range(150):
+        rows, cols = (int(v) for v in rng.integers(3, 13, size=2))
+        fwd, turn = _random_maps(rng, rows, cols)
+        gr, gc, gh = int(rng.integers(rows)), int(rng.integers(cols)), int(rng.integers(-1, 8))
+        fwd[gr, gc] = True
+        width = cols + 2
+        goal_cell = (gr + 1) * width + gc + 1
+        # Half the trials repair a field of zeros: the tabulated bound alone outside.
+        old = (turn_field(pad(fwd.view(np.uint8)), pad(turn.view(np.uint8)), width, goal_cell, gh)
+               if trial % 2 else np.zeros((rows + 2) * width * 8, dtype=np.int32))
+        fwd2, turn2 = _blocked_more(rng, fwd, turn, (gr, gc))
+        fp, tp = pad(fwd2.view(np.uint8)), pad(turn2.view(np.uint8))
+        r0 = int(rng.integers(1, rows + 1))
+        r1 = int(rng.integers(r0 + 1, rows + 2))
+        c0 = int(rng.integers(1, cols + 1))
+        c1 = int(rng.integers(c0 + 1, cols + 2))
+        repaired = old.copy()
+        repair_turn_field(fp, tp, width, repaired, r0, r1, c0, c1, goal_cell, gh, TURN_BOUND)
+        ref = windowed_reference(fp.reshape(rows + 2, width).astype(bool), tp.reshape(rows + 2, width).astype(bool),
+                                 old.reshape(rows + 2, width, 8).astype(np.int64), r0, r1, c0, c1,
+                                 gr + 1, gc + 1, gh)
+        got = repaired.reshape(rows + 2, width, 8)
+        live = fp.reshape(rows + 2, width).astype(bool)
+        # States of blocked cells never exist; everywhere else the repair is the reference.
+        assert np.array_equal(got[live], ref[live]), trial
+        outside = np.ones((rows + 2, width), dtype=bool)
+        outside[r0:r1, c0:c1] = False
+        assert np.array_equal(got[outside], old.reshape(rows + 2, width, 8)[outside]), trial
+
+
+def test_a_repaired_field_is_a_consistent_lower_bound_on_the_new_maps():
+    """What lets the search use it: never above the fresh field, never below the old one, and
+    no move drops it by more than the move's turns (consistency)."""
+    rng = np.random.default_rng(13)
+    for trial in range(150):
+        rows, cols = (int(v) for v in rng.integers(3, 14, size=2))
+        fwd, turn = _random_maps(rng, rows, cols)
+        gr, gc, gh = int(rng.integers(rows)), int(rng.integers(cols)), int(rng.integers(-1, 8))
+        fwd[gr, gc] = True
+        width = cols + 2
+        goal_cell = (gr + 1) * width + gc + 1
+        old = (turn_field(pad(fwd.view(np.uint8)), pad(turn.view(np.uint8)), width, goal_cell, gh)
+               if trial % 2 else np.zeros((rows + 2) * width * 8, dtype=np.int32))
+        fwd2, turn2 = _blocked_more(rng, fwd, turn, (gr, gc))
+        fp, tp = pad(fwd2.view(np.uint8)), pad(turn2.view(np.uint8))
+        r0 = int(rng.integers(1, rows + 1))
+        r1 = int(rng.integers(r0 + 1, rows + 2))
+        c0 = int(rng.integers(1, cols + 1))
+        c1 = int(rng.integers(c0 + 1, cols + 2))
+        t = old.copy()
+        repair_turn_field(fp, tp, width, t, r0, r1, c0, c1, goal_cell, gh, TURN_BOUND)
+        fresh = turn_field(fp, tp, width, goal_cell, gh).reshape(rows + 2, width, 8)
+        got = t.reshape(rows + 2, width, 8)
+        live = fp.reshape(rows + 2, width).astype(bool)
+        tb = tp.reshape(rows + 2, width).astype(bool)
+        assert (got[live] <= fresh[live]).all() and (got[live] >= old.reshape(rows + 2, width, 8)[live]).all()
+        for r in range(1, rows + 1):
+            for c in range(1, cols + 1):
+                if not live[r, c]:
+                    continue
+                for h in range(8):
+                    nr, nc = r + DY[h], c + DX[h]
+                    bound = max(int(got[r, c, h]),
+                                int(TURN_BOUND[h, displacement_class(gc + 1 - c, gr + 1 - r), gh if gh >= 0 else 8]))
+                    if live[nr, nc] and (h % 2 == 0 or (live[r, nc] and live[nr, c])):
+                        nxt = max(int(got[nr, nc, h]),
+                                  int(TURN_BOUND[h, displacement_class(gc + 1 - nc, gr + 1 - nr),
+                                                 gh if gh >= 0 else 8]))
+                        assert bound <= nxt, (trial, r, c, h)
+                    if tb[r, c]:
+                        for nh in ((h + 1) % 8, (h + 7) % 8):
+                            nxt = max(int(got[r, c, nh]),
+                                      int(TURN_BOUND[nh, displacement_class(gc + 1 - c, gr + 1 - r),
+                                                     gh if gh >= 0 else 8]))
+                            assert bound <= nxt + 1, (trial, r, c, h)
+
+
+def test_replans_through_repaired_fields_equal_exhaustive_dijkstra(monkeypatch):
+    """A memory's replans (cells blocked between searches, the start moving) repair its field
+    and keep the optimum. The windows are shrunk to fit these small grids."""
+    monkeypatch.setattr(astar, "REPAIR_MARGIN", 2)
+    monkeypatch.setattr(astar, "REPAIR_SHARE", 0.8)
+    rng = np.random.default_rng(14)
+    ws = SearchWorkspace()
+    repairs = steps = 0
+    while steps < 150:
+        rows, cols = int(rng.integers(10, 22)), int(rng.integers(10, 22))
+        fwd = rng.random((rows, cols)) > 0.1
+        turn = fwd & (rng.random((rows, cols)) > 0.25)
+        cs = np.full((rows, cols), STRAIGHT, dtype=np.int64)
+        cd = np.full((rows, cols), DIAGONAL, dtype=np.int64)
+        fwd[0, 0] = turn[0, 0] = fwd[rows - 1, cols - 1] = True
+        start, goal = (0, 0, int(rng.integers(8))), (rows - 1, cols - 1, int(rng.integers(-1, 8)))
+        turn_cost = int(rng.choice([1000, 4000, 40000]))
+        memory = HeuristicMemory((rows, cols), goal)
+        for _ in range(6):
+            ref = dijkstra(fwd, turn, cs, cd, turn_cost, start, goal)
+            cost, _, states = run_search(ws, fwd.view(np.uint8), turn.view(np.uint8), cs, cd, turn_cost,
+                                         start, goal, memory=memory)
+            assert cost == ref, (steps, start, goal)
+            steps += 1
+            if ref < 0:
+                break
+            assert path_cost(states, fwd, turn, cs, cd, turn_cost, cols) == cost
+            # A rock on the path a third of the way along, the rover a few states further on.
+            cell = int(states[len(states) // 3]) // 8
+            r, c = divmod(cell, cols)
+            fwd[max(0, r - 1):r + 2, max(0, c - 1):c + 2] = False
+            turn &= fwd
+            k = int(rng.integers(0, max(1, len(states) // 4)))
+            cell, h = divmod(int(states[k]), 8)
+            start = (cell // cols, cell % cols, h)
+            fwd[start[:2]] = fwd[goal[:2]] = True
+        repairs += memory.field_repairs
+    assert repairs >= 50, repairs
