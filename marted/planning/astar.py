@@ -239,7 +239,7 @@ def cell_heap_pop(heap: Int64Array, n: int) -> tuple[int, int]:
 
 @njit(cache=True, nogil=True)
 def cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64Array,
-               gr: int, gc: int, sr: int, sc: int, budget: int = -1) -> tuple[Int64Array, int, bool]:
+               gr: int, gc: int, sr: int, sc: int, budget: int) -> tuple[Int64Array, int, bool]:
     """Cheapest distance cost from cells to the goal cell, headings ignored (Dijkstra from the
     goal over the same 8-connected moves, corner rule and cell costs).
 
@@ -792,17 +792,42 @@ class HeuristicMemory:
         self.field_reuses = 0
 
 
-def _repair_window(changed: Int64Array, width: int, rows_p: int, sr: int,
+@njit(cache=True, nogil=True)
+def _map_changes(fwd: UInt8Array, turn: UInt8Array, old_fwd: UInt8Array, old_turn: UInt8Array,
+                 field_fwd: UInt8Array, field_turn: UInt8Array,
+                 width: int) -> tuple[bool, int, tuple[int, int, int, int], int]:
+    """One pass over padded maps: (any cell freer than ``old``, cells changed since ``old``,
+    their padded box (rows, then columns, half-open), bits changed since ``field``)."""
+    freed = False
+    changed = 0
+    stale = 0
+    r0 = c0 = 1 << 30
+    r1 = c1 = -1
+    for q in range(fwd.shape[0]):
+        f, t = fwd[q], turn[q]
+        if (f > old_fwd[q]) or (t > old_turn[q]):
+            freed = True
+        if f != old_fwd[q] or t != old_turn[q]:
+            changed += 1
+            r = q // width
+            c = q - r * width
+            r0 = min(r0, r)
+            r1 = max(r1, r + 1)
+            c0 = min(c0, c)
+            c1 = max(c1, c + 1)
+        stale += (f != field_fwd[q]) + (t != field_turn[q])
+    return freed, changed, (r0, r1, c0, c1), stale
+
+
+def _repair_window(box: tuple[int, int, int, int], width: int, rows_p: int, sr: int,
                    sc: int) -> tuple[int, int, int, int] | None:
-    """The padded box (rows, then columns, half-open) of the changed cells and the start,
-    grown by ``REPAIR_MARGIN``; None when it covers more than ``REPAIR_SHARE`` of the cells (a
-    fresh field then costs about as much)."""
-    pr = changed // width
-    pc = changed - pr * width
-    pr0 = max(1, min(int(pr.min()), sr + 1) - REPAIR_MARGIN)
-    pr1 = min(rows_p - 1, max(int(pr.max()), sr + 1) + 1 + REPAIR_MARGIN)
-    pc0 = max(1, min(int(pc.min()), sc + 1) - REPAIR_MARGIN)
-    pc1 = min(width - 1, max(int(pc.max()), sc + 1) + 1 + REPAIR_MARGIN)
+    """The padded box (rows, then columns, half-open) of the changed cells (``box``) and the
+    start, grown by ``REPAIR_MARGIN``; None when it covers more than ``REPAIR_SHARE`` of the
+    cells (a fresh field then costs about as much)."""
+    pr0 = max(1, min(box[0], sr + 1) - REPAIR_MARGIN)
+    pr1 = min(rows_p - 1, max(box[1], sr + 2) + REPAIR_MARGIN)
+    pc0 = max(1, min(box[2], sc + 1) - REPAIR_MARGIN)
+    pc1 = min(width - 1, max(box[3], sc + 2) + REPAIR_MARGIN)
     if (pr1 - pr0) * (pc1 - pc0) > REPAIR_SHARE * (rows_p - 2) * (width - 2):
         return None
     return pr0, pr1, pc0, pc1
@@ -870,15 +895,12 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
             memory.turn_maps = memory.search_maps
             memory.field_maps = None
         old_fwd, old_turn = memory.turn_maps  # type: ignore[misc]
-        if (fwd_p > old_fwd).any() or (turn_p > old_turn).any():
+        field_fwd, field_turn = memory.field_maps or memory.turn_maps  # type: ignore[misc]
+        freed, changed, box, stale = _map_changes(fwd_p, turn_p, old_fwd, old_turn, field_fwd, field_turn, width)
+        if freed:
             raise ValueError("heuristic memory used on maps with cells freed since it was taught")
-        fresh_field = False
-        if memory.field_maps is not None:
-            field_fwd, field_turn = memory.field_maps
-            fresh_field = (np.count_nonzero(field_fwd != fwd_p) + np.count_nonzero(field_turn != turn_p)
-                           > STALE_SHARE * rows * cols)
-        changed = np.flatnonzero((old_fwd != fwd_p) | (old_turn != turn_p))
-        window = None if fresh_field or changed.size == 0 else _repair_window(changed, width, rows + 2, sr, sc)
+        fresh_field = memory.field_maps is not None and stale > STALE_SHARE * rows * cols
+        window = None if fresh_field or changed == 0 else _repair_window(box, width, rows + 2, sr, sc)
         # The field repaired around the change (measured: repairing at once beats a short
         # search on the field as it was first, which only pays where the change needs no
         # detour), or as it is when nothing changed; fresh when either runs long.
@@ -895,7 +917,7 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
                 if not exact:
                     # The full cost-to-go first, as a fresh plan has it by now: an enclosed goal
                     # (a rock that closed the only way) then fails without a field.
-                    dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
+                    dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, -1)
                     if dist[sr, sc] < 0:
                         return -1, total, np.empty(0, dtype=np.int64), True
                     absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
@@ -922,7 +944,7 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
             memory.search_maps = (fwd_p, turn_p)
         elif not exact:
             # Tell an enclosed goal apart from a lattice without a path, as a fresh plan does.
-            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
+            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, -1)
             if dist[sr, sc] < 0:
                 return -1, total, np.empty(0, dtype=np.int64), True
         return int(cost), total, states, False
@@ -933,7 +955,7 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
     total = int(spent)
     if cost == CAPPED:
         if not exact:
-            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc)
+            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, -1)
             if dist[sr, sc] < 0:
                 return -1, total, np.empty(0, dtype=np.int64), True
             absorb_cost_to_go(dist_lb, dist, floor, gr, gc)

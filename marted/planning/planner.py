@@ -332,6 +332,13 @@ def warm_up() -> None:
     costs = np.full((4, 4), STRAIGHT, dtype=np.int64)
     plan_search(SearchWorkspace(), free, free, costs, costs * 1414 // 1000, STRAIGHT, (0, 0, 0), (3, 2, -1),
                 quick_expansions=0)
+    # A replan of that goal: the memory's field repaired round a blocked cell (a window too
+    # large for the small map would fall back to a fresh field, so it is repaired directly too).
+    ws = SearchWorkspace()
+    memory = HeuristicMemory((4, 4), (3, 2, -1))
+    for blocked in (False, True):
+        free[1, 2] = 0 if blocked else 1
+        plan_search(ws, free, free, costs, costs * 1414 // 1000, STRAIGHT, (0, 0, 0), (3, 2, -1), memory=memory)
     padded = pad(free)
     repair_turn_field(padded, padded, 6, turn_field(padded, padded, 6, 3 * 6 + 4, -1), 1, 3, 1, 3, 3 * 6 + 4, -1,
                       TURN_BOUND)

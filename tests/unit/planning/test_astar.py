@@ -130,15 +130,15 @@ def test_unreachable_goal_and_blocked_corner():
                                           (0, 0, 0), (4, 4, -1))
     # The cell-level cost-to-go already shows the goal cannot be reached: no search at all.
     assert cost == -1 and states.shape == (0,) and expansions == 0
-    to_go, floor, complete = cost_to_go(fwd.view(np.uint8), cs, cd, 4, 4, 0, 0)
+    to_go, floor, complete = cost_to_go(fwd.view(np.uint8), cs, cd, 4, 4, 0, 0, -1)
     assert complete and to_go[0, 0] == -1 and to_go[4, 0] == 4 * STRAIGHT
     fwd[3, :] = True
-    to_go, floor, complete = cost_to_go(fwd.view(np.uint8), cs, cd, 4, 4, 0, 0)
+    to_go, floor, complete = cost_to_go(fwd.view(np.uint8), cs, cd, 4, 4, 0, 0, -1)
     # (0, 0) -> (4, 4): around the blocked corner at (1, 2)/(2, 1) costs more than 4 diagonals;
     # the search stopped there, in the bucket (one cheapest step wide) starting at ``floor``,
     # and every cell it did not settle is at least ``floor`` away (checked on a full run).
     assert not complete and to_go[0, 0] > 4 * DIAGONAL and floor <= to_go[0, 0] < floor + STRAIGHT
-    full, _, done = cost_to_go(fwd.view(np.uint8), cs, cd, 4, 4, -1, -1)
+    full, _, done = cost_to_go(fwd.view(np.uint8), cs, cd, 4, 4, -1, -1, -1)
     assert done and np.array_equal(full[to_go >= 0], to_go[to_go >= 0])
     assert np.all(full[(to_go < 0) & (full >= 0)] >= floor)
     # (1,1) -> (2,2) only around: the corner between (1,2) and (2,1) is never cut.

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -20,7 +24,6 @@ from marted.planning.planner import (
     Planner,
     PlanResult,
     StartBlockedError,
-    warm_up,
 )
 from marted.planning.smooth import line_free
 from marted.planning.tiers import build_tier_maps, tier_radii
@@ -263,5 +266,39 @@ def test_same_cell_start_and_goal_turns_in_place():
     assert result.waypoints[-1].yaw_rad == pytest.approx(math.pi / 2)
 
 
-def test_warm_up_runs():
-    warm_up()
+_WARM_CHECK = """
+import importlib, json
+from marted.planning.planner import warm_up
+warm_up()
+mods = [importlib.import_module('marted.planning.' + m) for m in
+        ('astar', 'replan', 'tiers', 'inflate', 'smooth', 'planner', 'footprint')]
+def signatures():
+    return {m.__name__ + '.' + k: len(v.signatures) for m in mods for k, v in vars(m).items()
+            if hasattr(v, 'signatures')}
+before = signatures()
+from marted.bench.cases_planning import BOXED_GOAL, GOAL, START, _moving_sweeps
+from marted.config import PlanningConfig, RoverConfig
+from marted.planning.layout import boxed_goal, random_rmc_layout
+from marted.planning.planner import Planner
+from marted.planning.replan import Replanner
+rover, planning = RoverConfig(), PlanningConfig()
+replanner, scratch = Replanner(rover, planning), Planner(rover, planning)
+for grid, start in _moving_sweeps()[:30]:  # rocks on the path: long searches, repaired fields
+    replanner.plan(grid, start, GOAL)
+    scratch.plan(grid, start, GOAL)
+boxed = boxed_goal(random_rmc_layout(0, 0.05), BOXED_GOAL).grid  # all three tiers
+replanner.plan(boxed, START, BOXED_GOAL)
+scratch.plan(boxed, START, BOXED_GOAL)
+after = signatures()
+print(json.dumps({k: [before.get(k, 0), v] for k, v in after.items() if before.get(k, 0) != v}))
+"""
+
+
+def test_warm_up_compiles_every_kernel_a_plan_or_replan_uses(tmp_path):
+    """The daemon reports READY after warm_up(): no plan may compile a kernel later (a compile
+    costs 0.1-1 s). Run in a fresh process with an empty kernel cache, so no earlier test has
+    compiled anything for it."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", _WARM_CHECK], env=env, capture_output=True, text=True,
+                         timeout=600, check=True)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == {}
