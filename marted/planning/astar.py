@@ -747,9 +747,9 @@ class HeuristicMemory:
 
     ``turns`` is the turn field toward this goal (None: none yet): computed by a search that
     ran long, then repaired by each later search round the cells blocked since
-    (``turn_maps``, the padded maps it is consistent for). It is computed afresh once
-    ``STALE_SHARE`` of the cells have been blocked since the last fresh one (``field_maps``),
-    or when a search on it runs long. ``search_maps`` are the padded maps of the last search,
+    (``turn_maps``, copies of the Forward and Turn maps it is consistent for). It is computed
+    afresh once ``STALE_SHARE`` of the cells have been blocked since the last fresh one
+    (``field_maps``), or when a search on it runs long. ``search_maps`` are the maps of the last search,
     which tell a replan what changed.
 
     Forgetting (:meth:`forget`) starts a new ``epoch``: learned values are stored tagged with
@@ -765,10 +765,10 @@ class HeuristicMemory:
         self.cleared = True
         self.epoch = 1  # learned values of other epochs are forgotten (0: the workspace's none)
         self.turns: Int32Array | None = None
-        self.turn_maps: tuple[UInt8Array, UInt8Array] | None = None  # padded Forward, Turn
+        self.turn_maps: tuple[UInt8Array, UInt8Array] | None = None  # Forward, Turn
         self.field_maps: tuple[UInt8Array, UInt8Array] | None = None  # those of the last fresh field
         self.field_repairs = 0  # searches that repaired ``turns`` in a window
-        self.search_maps: tuple[UInt8Array, UInt8Array] | None = None  # padded maps of the last search
+        self.search_maps: tuple[UInt8Array, UInt8Array] | None = None  # maps of the last search
         self.field_reuses = 0  # searches that used ``turns`` without computing it
 
     def fits(self, shape: tuple[int, int], goal: tuple[int, int, int]) -> bool:
@@ -794,28 +794,26 @@ class HeuristicMemory:
 
 @njit(cache=True, nogil=True)
 def _map_changes(fwd: UInt8Array, turn: UInt8Array, old_fwd: UInt8Array, old_turn: UInt8Array,
-                 field_fwd: UInt8Array, field_turn: UInt8Array,
-                 width: int) -> tuple[bool, int, tuple[int, int, int, int], int]:
-    """One pass over padded maps: (any cell freer than ``old``, cells changed since ``old``,
-    their padded box (rows, then columns, half-open), bits changed since ``field``)."""
+                 field_fwd: UInt8Array, field_turn: UInt8Array) -> tuple[bool, int, tuple[int, int, int, int], int]:
+    """One pass over the maps: (any cell freer than ``old``, cells changed since ``old``, their
+    padded box (rows, then columns, half-open), bits changed since ``field``)."""
     freed = False
     changed = 0
     stale = 0
     r0 = c0 = 1 << 30
     r1 = c1 = -1
-    for q in range(fwd.shape[0]):
-        f, t = fwd[q], turn[q]
-        if (f > old_fwd[q]) or (t > old_turn[q]):
-            freed = True
-        if f != old_fwd[q] or t != old_turn[q]:
-            changed += 1
-            r = q // width
-            c = q - r * width
-            r0 = min(r0, r)
-            r1 = max(r1, r + 1)
-            c0 = min(c0, c)
-            c1 = max(c1, c + 1)
-        stale += (f != field_fwd[q]) + (t != field_turn[q])
+    for r in range(fwd.shape[0]):
+        for c in range(fwd.shape[1]):
+            f, t = fwd[r, c], turn[r, c]
+            if f > old_fwd[r, c] or t > old_turn[r, c]:
+                freed = True
+            if f != old_fwd[r, c] or t != old_turn[r, c]:
+                changed += 1
+                r0 = min(r0, r + 1)
+                r1 = max(r1, r + 2)
+                c0 = min(c0, c + 1)
+                c1 = max(c1, c + 2)
+            stale += (f != field_fwd[r, c]) + (t != field_turn[r, c])
     return freed, changed, (r0, r1, c0, c1), stale
 
 
@@ -889,14 +887,14 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
         # A replan of this goal: the field is brought up to these maps around what changed
         # since the last search (a field of zeros, the tabulated bound alone, when no search to
         # the goal has run long), then searched at once.
-        fwd_p, turn_p = pad(fwd_free), pad(turn_free)
+        maps = (fwd_free.copy(), turn_free.copy())  # the caller's arrays may change later
         if memory.turns is None:
-            memory.turns = np.zeros(fwd_p.shape[0] * 8, dtype=np.int32)
+            memory.turns = np.zeros((rows + 2) * width * 8, dtype=np.int32)
             memory.turn_maps = memory.search_maps
             memory.field_maps = None
         old_fwd, old_turn = memory.turn_maps  # type: ignore[misc]
         field_fwd, field_turn = memory.field_maps or memory.turn_maps  # type: ignore[misc]
-        freed, changed, box, stale = _map_changes(fwd_p, turn_p, old_fwd, old_turn, field_fwd, field_turn, width)
+        freed, changed, box, stale = _map_changes(fwd_free, turn_free, old_fwd, old_turn, field_fwd, field_turn)
         if freed:
             raise ValueError("heuristic memory used on maps with cells freed since it was taught")
         fresh_field = memory.field_maps is not None and stale > STALE_SHARE * rows * cols
@@ -906,12 +904,15 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
         # detour), or as it is when nothing changed; fresh when either runs long.
         stages = (_FRESH,) if fresh_field else (_REPAIRED, _FRESH) if window is not None else (_AS_IS, _FRESH)
         total = 0
+        fwd_p, turn_p = (pad(fwd_free), pad(turn_free)) if stages[0] != _AS_IS else (fwd_free, turn_free)
         for k, stage in enumerate(stages):
+            if stage == _FRESH and fwd_p is fwd_free:  # padded only for a field's kernels
+                fwd_p, turn_p = pad(fwd_free), pad(turn_free)
             if stage == _REPAIRED:
                 pr0, pr1, pc0, pc1 = window  # type: ignore[misc]
                 repair_turn_field(fwd_p, turn_p, width, memory.turns, pr0, pr1, pc0, pc1,
                                   (gr + 1) * width + gc + 1, goal[2], TURN_BOUND)
-                memory.turn_maps = (fwd_p, turn_p)
+                memory.turn_maps = maps
                 memory.field_repairs += 1
             elif stage == _FRESH:
                 if not exact:
@@ -923,7 +924,7 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
                     absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
                     exact = True
                 memory.turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
-                memory.turn_maps = memory.field_maps = (fwd_p, turn_p)
+                memory.turn_maps = memory.field_maps = maps
                 fresh_field = True
             if k > 0:
                 stamp = ws.next_stamp(rows * cols * 8)
@@ -941,7 +942,7 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
         if cost >= 0:
             learn(memory.learned, ws.order, int(spent), ws.g, int(cost), memory.epoch)
             memory.searches += 1
-            memory.search_maps = (fwd_p, turn_p)
+            memory.search_maps = maps
         elif not exact:
             # Tell an enclosed goal apart from a lattice without a path, as a fresh plan does.
             dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, -1)
@@ -963,7 +964,7 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
         turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
         if memory is not None:
             memory.turns = turns
-            memory.turn_maps = memory.field_maps = (fwd_p, turn_p)
+            memory.turn_maps = memory.field_maps = (fwd_free.copy(), turn_free.copy())
         stamp = ws.next_stamp(rows * cols * 8)
         cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                      sr, sc, start[2], gr, gc, goal[2],
@@ -973,7 +974,7 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
     if memory is not None and cost >= 0:
         learn(memory.learned, ws.order, int(spent), ws.g, int(cost), memory.epoch)
         memory.searches += 1
-        memory.search_maps = (pad(fwd_free), pad(turn_free))
+        memory.search_maps = (fwd_free.copy(), turn_free.copy())
     return int(cost), total, states, False
 
 
