@@ -354,10 +354,14 @@ def _offsets(width: int) -> tuple[Int64Array, Int64Array, Int64Array]:
 
 
 @njit(cache=True, nogil=True)
-def turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, goal_cell: int, gh: int) -> Int32Array:
-    """The fewest turns ``T`` (see the module notes) over the padded maps (:func:`pad`,
-    ``width`` = cols + 2) to the goal at padded cell ``goal_cell`` and heading ``gh`` (-1: any
-    heading); :data:`NO_ROUTE` where no lattice path reaches it."""
+def _solve_levels(fwd: UInt8Array, turn: UInt8Array, width: int, t: Int32Array, inside: UInt8Array,
+                  exit_s: Int64Array, exit_l: Int64Array, nexit: int, n: int) -> None:
+    """The turn field's level loop, shared by :func:`turn_field` and :func:`repair_turn_field`.
+
+    ``exit_s[:nexit]`` are seed states with their levels ``exit_l``; ``inside`` marks the padded
+    cells that may be solved (``t`` there must hold NO_ROUTE), ``n`` bounds their states. Level
+    by level: every state that drives straight into a seed shares its level (the ray traced
+    back), and the two turns in place of each state solved seed the next level."""
     off, side, up = _offsets(width)
 
     def forward_ok(q: int, h: int) -> bool:  # the move out of cell q in heading h
@@ -365,17 +369,17 @@ def turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, goal_cell: int, gh
             return False
         return (h & 1) == 0 or (fwd[q + side[h]] != 0 and fwd[q + up[h]] != 0)
 
-    n = fwd.shape[0] * 8
-    t = np.full(n, NO_ROUTE, dtype=np.int32)
+    by_level = np.argsort(exit_l[:nexit], kind="mergesort")
     cur = np.empty(n, dtype=np.int64)
-    seeds = np.empty(2 * n + 8, dtype=np.int64)
+    seeds = np.empty(2 * n + nexit + 8, dtype=np.int64)
     nseed = 0
-    for h in range(8):
-        if gh < 0 or h == gh:
-            seeds[nseed] = goal_cell * 8 + h
+    k = 0
+    level = exit_l[by_level[0]] if nexit > 0 else 0
+    while nseed > 0 or k < nexit:
+        while k < nexit and exit_l[by_level[k]] == level:
+            seeds[nseed] = exit_s[by_level[k]]
             nseed += 1
-    level = 0
-    while nseed > 0:
+            k += 1
         ncur = 0
         for i in range(nseed):
             s = seeds[i]
@@ -384,13 +388,12 @@ def turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, goal_cell: int, gh
             h = s & 7
             step = off[h] * 8
             p = s >> 3
-            # Every state that drives straight into s shares its level: trace the ray back.
             while True:
                 t[s] = level
                 cur[ncur] = s
                 ncur += 1
                 q = p - off[h]
-                if not forward_ok(q, h):
+                if inside[q] == 0 or not forward_ok(q, h):
                     break
                 s -= step
                 p = q
@@ -411,6 +414,25 @@ def turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, goal_cell: int, gh
                     seeds[nseed] = b
                     nseed += 1
         level += 1
+        if nseed == 0 and k < nexit:
+            level = max(level, exit_l[by_level[k]])
+
+
+@njit(cache=True, nogil=True)
+def turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, goal_cell: int, gh: int) -> Int32Array:
+    """The fewest turns ``T`` (see the module notes) over the padded maps (:func:`pad`,
+    ``width`` = cols + 2) to the goal at padded cell ``goal_cell`` and heading ``gh`` (-1: any
+    heading); :data:`NO_ROUTE` where no lattice path reaches it."""
+    n = fwd.shape[0] * 8
+    t = np.full(n, NO_ROUTE, dtype=np.int32)
+    seeds = np.empty(8, dtype=np.int64)
+    nseed = 0
+    for h in range(8):
+        if gh < 0 or h == gh:
+            seeds[nseed] = goal_cell * 8 + h
+            nseed += 1
+    # Every Forward-free cell may be solved (the blocked ring stops every ray).
+    _solve_levels(fwd, turn, width, t, fwd, seeds, np.zeros(8, dtype=np.int64), nseed, n)
     return t
 
 
@@ -478,57 +500,10 @@ def repair_turn_field(fwd: UInt8Array, turn: UInt8Array, width: int, t: Int32Arr
                 exit_s[nexit] = goal_cell * 8 + h
                 exit_l[nexit] = 0
                 nexit += 1
-    inside = np.zeros(fwd.shape[0], dtype=np.uint8)  # a mask: no division in the ray loop
+    inside = np.zeros(fwd.shape[0], dtype=np.uint8)
     for r in range(pr0, pr1):
         inside[r * width + pc0:r * width + pc1] = 1
-    by_level = np.argsort(exit_l[:nexit], kind="mergesort")
-    cur = np.empty(n, dtype=np.int64)
-    seeds = np.empty(2 * n + exits, dtype=np.int64)
-    nseed = 0
-    k = 0
-    level = exit_l[by_level[0]] if nexit > 0 else 0
-    while nseed > 0 or k < nexit:
-        while k < nexit and exit_l[by_level[k]] == level:
-            seeds[nseed] = exit_s[by_level[k]]
-            nseed += 1
-            k += 1
-        ncur = 0
-        for i in range(nseed):
-            s = seeds[i]
-            if t[s] <= level:
-                continue
-            h = s & 7
-            step = off[h] * 8
-            p = s >> 3
-            # Every state of the window that drives straight into s shares its level.
-            while True:
-                t[s] = level
-                cur[ncur] = s
-                ncur += 1
-                q = p - off[h]
-                if inside[q] == 0 or not forward_ok(q, h):
-                    break
-                s -= step
-                p = q
-                if t[s] <= level:
-                    break
-        nseed = 0
-        for i in range(ncur):
-            s = cur[i]
-            if fwd[s >> 3] != 0 and turn[s >> 3] != 0:
-                base = s & ~7
-                h = s & 7
-                a = base + ((h + 1) & 7)
-                b = base + ((h + 7) & 7)
-                if t[a] > level + 1:
-                    seeds[nseed] = a
-                    nseed += 1
-                if t[b] > level + 1:
-                    seeds[nseed] = b
-                    nseed += 1
-        level += 1
-        if nseed == 0 and k < nexit:
-            level = max(level, exit_l[by_level[k]])
+    _solve_levels(fwd, turn, width, t, inside, exit_s, exit_l, nexit, n)
     return n
 
 

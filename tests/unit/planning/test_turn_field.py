@@ -179,41 +179,43 @@ def windowed_reference(fwd, turn, outside, r0, r1, c0, c1, gr, gc, gh):
 def test_a_repair_over_the_whole_grid_equals_a_fresh_field():
     rng = np.random.default_rng(11)
     for trial in range(150):
-        rows, cols = (int(v) for v in rng.integers(3, 14, size=2))
-        fwd, turn = _random_maps(rng, rows, cols)
-        gr, gc, gh = int(rng.integers(rows)), int(rng.integers(cols)), int(rng.integers(-1, 8))
-        fwd[gr, gc] = True
+        _, cols, gr, gc, gh, fp, tp, _, _, repaired = _repair_case(rng, 1, whole=True)
         width = cols + 2
-        goal_cell = (gr + 1) * width + gc + 1
-        old = turn_field(pad(fwd.view(np.uint8)), pad(turn.view(np.uint8)), width, goal_cell, gh)
-        fwd2, turn2 = _blocked_more(rng, fwd, turn, (gr, gc))
-        fp, tp = pad(fwd2.view(np.uint8)), pad(turn2.view(np.uint8))
-        repaired = old.copy()
-        n = repair_turn_field(fp, tp, width, repaired, 1, rows + 1, 1, cols + 1, goal_cell, gh, TURN_BOUND)
-        assert n == rows * cols * 8
-        assert np.array_equal(repaired, turn_field(fp, tp, width, goal_cell, gh)), trial
+        assert np.array_equal(repaired, turn_field(fp, tp, width, (gr + 1) * width + gc + 1, gh)), trial
+
+
+def _repair_case(rng, trial, whole=False):
+    """Random maps, blocked further, and a random window of them (the whole grid if ``whole``)
+    repaired: odd trials from the old maps' field, even ones from a field of zeros (the
+    tabulated bound alone outside)."""
+    rows, cols = (int(v) for v in rng.integers(3, 14, size=2))
+    fwd, turn = _random_maps(rng, rows, cols)
+    gr, gc, gh = int(rng.integers(rows)), int(rng.integers(cols)), int(rng.integers(-1, 8))
+    fwd[gr, gc] = True
+    width = cols + 2
+    goal_cell = (gr + 1) * width + gc + 1
+    old = (turn_field(pad(fwd.view(np.uint8)), pad(turn.view(np.uint8)), width, goal_cell, gh)
+           if trial % 2 else np.zeros((rows + 2) * width * 8, dtype=np.int32))
+    fwd2, turn2 = _blocked_more(rng, fwd, turn, (gr, gc))
+    fp, tp = pad(fwd2.view(np.uint8)), pad(turn2.view(np.uint8))
+    if whole:
+        r0, r1, c0, c1 = 1, rows + 1, 1, cols + 1
+    else:
+        r0 = int(rng.integers(1, rows + 1))
+        r1 = int(rng.integers(r0 + 1, rows + 2))
+        c0 = int(rng.integers(1, cols + 1))
+        c1 = int(rng.integers(c0 + 1, cols + 2))
+    repaired = old.copy()
+    n = repair_turn_field(fp, tp, width, repaired, r0, r1, c0, c1, goal_cell, gh, TURN_BOUND)
+    assert n == (r1 - r0) * (c1 - c0) * 8
+    return rows, cols, gr, gc, gh, fp, tp, old, (r0, r1, c0, c1), repaired
 
 
 def test_a_repaired_window_solves_its_states_exactly_from_the_values_at_its_exits():
     rng = np.random.default_rng(12)
     for trial in range(150):
-        rows, cols = (int(v) for v in rng.integers(3, 13, size=2))
-        fwd, turn = _random_maps(rng, rows, cols)
-        gr, gc, gh = int(rng.integers(rows)), int(rng.integers(cols)), int(rng.integers(-1, 8))
-        fwd[gr, gc] = True
+        rows, cols, gr, gc, gh, fp, tp, old, (r0, r1, c0, c1), repaired = _repair_case(rng, trial)
         width = cols + 2
-        goal_cell = (gr + 1) * width + gc + 1
-        # Half the trials repair a field of zeros: the tabulated bound alone outside.
-        old = (turn_field(pad(fwd.view(np.uint8)), pad(turn.view(np.uint8)), width, goal_cell, gh)
-               if trial % 2 else np.zeros((rows + 2) * width * 8, dtype=np.int32))
-        fwd2, turn2 = _blocked_more(rng, fwd, turn, (gr, gc))
-        fp, tp = pad(fwd2.view(np.uint8)), pad(turn2.view(np.uint8))
-        r0 = int(rng.integers(1, rows + 1))
-        r1 = int(rng.integers(r0 + 1, rows + 2))
-        c0 = int(rng.integers(1, cols + 1))
-        c1 = int(rng.integers(c0 + 1, cols + 2))
-        repaired = old.copy()
-        repair_turn_field(fp, tp, width, repaired, r0, r1, c0, c1, goal_cell, gh, TURN_BOUND)
         ref = windowed_reference(fp.reshape(rows + 2, width).astype(bool), tp.reshape(rows + 2, width).astype(bool),
                                  old.reshape(rows + 2, width, 8).astype(np.int64), r0, r1, c0, c1,
                                  gr + 1, gc + 1, gh)
@@ -231,23 +233,9 @@ def test_a_repaired_field_is_a_consistent_lower_bound_on_the_new_maps():
     no move drops it by more than the move's turns (consistency)."""
     rng = np.random.default_rng(13)
     for trial in range(150):
-        rows, cols = (int(v) for v in rng.integers(3, 14, size=2))
-        fwd, turn = _random_maps(rng, rows, cols)
-        gr, gc, gh = int(rng.integers(rows)), int(rng.integers(cols)), int(rng.integers(-1, 8))
-        fwd[gr, gc] = True
+        rows, cols, gr, gc, gh, fp, tp, old, _, t = _repair_case(rng, trial)
         width = cols + 2
-        goal_cell = (gr + 1) * width + gc + 1
-        old = (turn_field(pad(fwd.view(np.uint8)), pad(turn.view(np.uint8)), width, goal_cell, gh)
-               if trial % 2 else np.zeros((rows + 2) * width * 8, dtype=np.int32))
-        fwd2, turn2 = _blocked_more(rng, fwd, turn, (gr, gc))
-        fp, tp = pad(fwd2.view(np.uint8)), pad(turn2.view(np.uint8))
-        r0 = int(rng.integers(1, rows + 1))
-        r1 = int(rng.integers(r0 + 1, rows + 2))
-        c0 = int(rng.integers(1, cols + 1))
-        c1 = int(rng.integers(c0 + 1, cols + 2))
-        t = old.copy()
-        repair_turn_field(fp, tp, width, t, r0, r1, c0, c1, goal_cell, gh, TURN_BOUND)
-        fresh = turn_field(fp, tp, width, goal_cell, gh).reshape(rows + 2, width, 8)
+        fresh = turn_field(fp, tp, width, (gr + 1) * width + gc + 1, gh).reshape(rows + 2, width, 8)
         got = t.reshape(rows + 2, width, 8)
         live = fp.reshape(rows + 2, width).astype(bool)
         tb = tp.reshape(rows + 2, width).astype(bool)
