@@ -48,9 +48,12 @@ Before any search to the goal ran long, the field repaired is one of zeros: the 
 outside the window. Measured and kept out: keeping ``T`` exact across sweeps by a dynamic
 shortest-path update (Ramalingam and Reps 1996: it re-solved 5 000-15 000 states for a rock on
 the path at 0.7-3 ms, slower than a fresh field), a fresh field for every later search to a
-goal (the median replan rose, cheap ones paying 0.8 ms), and a short search on the field as it
+goal (the median replan rose, cheap ones paying 0.8 ms), a short search on the field as it
 stood before repairing (ski rental: it lost more on the rocks that need a detour than it saved
-on those that do not).
+on those that do not), a first repair round the rock alone that went on to the start only when
+the old path's entry value rose (no gain), windows without the start (the states between start
+and rock keep values the rock made too low: on-path replans in the third quartile went from
+0.7x to 1.1x of a fresh plan), and a bit-parallel field (exact, 0.67 against 0.8 ms).
 A replanner may pass a :class:`HeuristicMemory`: the heuristic is then the max of the above
 (with the distance bounds of earlier searches to the same goal) and the values learned by
 earlier searches (Adaptive A*); the max of consistent heuristics is consistent.
