@@ -809,6 +809,17 @@ def _repair_window(box: tuple[int, int, int, int], width: int, rows_p: int, sr: 
     return pr0, pr1, pc0, pc1
 
 
+def _full_cost_to_go(fwd_free: UInt8Array, cost_straight: Int64Array, cost_diag: Int64Array, gr: int,
+                     gc: int, sr: int, sc: int, dist_lb: Int64Array) -> tuple[Int64Array, bool] | None:
+    """The cost-to-go run until the start is settled, absorbed into ``dist_lb``: (cost, complete),
+    or None when no cell route joins start and goal (the goal is enclosed)."""
+    dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, -1)
+    if dist[sr, sc] < 0:
+        return None
+    absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+    return dist, complete
+
+
 def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array,
                 cost_straight: Int64Array, cost_diag: Int64Array, turn_cost: int,
                 start: tuple[int, int, int], goal: tuple[int, int, int],
@@ -896,10 +907,10 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
                 if not exact:
                     # The full cost-to-go first, as a fresh plan has it by now: an enclosed goal
                     # (a rock that closed the only way) then fails without a field.
-                    dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, -1)
-                    if dist[sr, sc] < 0:
+                    full = _full_cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, dist_lb)
+                    if full is None:
                         return -1, total, np.empty(0, dtype=np.int64), True
-                    absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+                    dist, complete = full
                     exact = True
                 memory.turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
                 memory.turn_maps = memory.field_maps = maps
@@ -921,11 +932,9 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
             learn(memory.learned, ws.order, int(spent), ws.g, int(cost), memory.epoch)
             memory.searches += 1
             memory.search_maps = maps
-        elif not exact:
-            # Tell an enclosed goal apart from a lattice without a path, as a fresh plan does.
-            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, -1)
-            if dist[sr, sc] < 0:
-                return -1, total, np.empty(0, dtype=np.int64), True
+        elif not exact and _full_cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, dist_lb) is None:
+            # An enclosed goal told apart from a lattice without a path, as a fresh plan does.
+            return -1, total, np.empty(0, dtype=np.int64), True
         return int(cost), total, states, False
     cost, spent, states = search(fwd_free, turn_free, cost_straight, cost_diag, turn_cost,
                                  sr, sc, start[2], gr, gc, goal[2],
@@ -934,10 +943,10 @@ def plan_search(ws: SearchWorkspace, fwd_free: UInt8Array, turn_free: UInt8Array
     total = int(spent)
     if cost == CAPPED:
         if not exact:
-            dist, floor, complete = cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, -1)
-            if dist[sr, sc] < 0:
+            full = _full_cost_to_go(fwd_free, cost_straight, cost_diag, gr, gc, sr, sc, dist_lb)
+            if full is None:
                 return -1, total, np.empty(0, dtype=np.int64), True
-            absorb_cost_to_go(dist_lb, dist, floor, gr, gc)
+            dist, complete = full
         fwd_p, turn_p = pad(fwd_free), pad(turn_free)
         turns = turn_field(fwd_p, turn_p, width, (gr + 1) * width + gc + 1, goal[2])
         if memory is not None:
