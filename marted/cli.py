@@ -5,7 +5,7 @@ Each subcommand lives in :mod:`marted.commands` as a module with ``NAME``, ``HEL
 ``marted --help`` stays fast on the rover.
 
 Exit codes are one scheme for every command: 0 ok, 1 runtime failure (a plan not found, a device
-gone), 2 bad input or usage (a bad argument, config or file: :class:`marted.hal.BadInput`), 3
+gone), 2 bad input or usage (a bad argument, config or file: :class:`marted.errors.BadInput`), 3
 refused (zeroing on a moving rover). Errors are one line on stderr, never a traceback
 (``MARTED_TRACEBACK=1`` re-raises an unexpected exception for debugging).
 """
@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from marted.config import ConfigError
-    from marted.hal import BadInput, MartedError
+    from marted.errors import BadInput, MartedError
 
     args = build_parser().parse_args(argv)
     name = f"marted {args.command}"

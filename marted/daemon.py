@@ -32,8 +32,9 @@ from marted.attitude import ahrs, sass, zeroing
 from marted.clock import Clock, hold_time, within
 from marted.config import Config, state_path
 from marted.control import FollowCommand, FollowParams, follow_step
+from marted.errors import DeviceError
 from marted.gimbal_history import GimbalHistory
-from marted.hal import DeviceError, Devices
+from marted.hal import Devices
 from marted.localization.matching import Fix, Localizer
 from marted.localization.tracker import PoseTracker, body_from_sensor
 from marted.messages import (

@@ -4,8 +4,7 @@ The daemon sees only these protocols; it cannot tell whether a Phidget, a Hokuyo
 the simulator is behind them. Backends are named in ``[backends]`` of the config and imported
 lazily, so a machine without a vendor library never imports it.
 
-Errors form a small hierarchy; drivers translate vendor exceptions at the boundary
-(``raise DeviceNotFound(...) from err``) and nothing vendor-specific leaks upward.
+Errors live in :mod:`marted.errors`.
 """
 
 from __future__ import annotations
@@ -14,43 +13,12 @@ import importlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
+from marted.errors import MartedError
 from marted.messages import DriveCommand, GimbalState, ImuSample, LidarScan, WheelOdometry
 
 if TYPE_CHECKING:
     from marted.clock import Clock
     from marted.config import Config
-
-
-class MartedError(Exception):
-    """Base of every error marted raises on purpose."""
-
-
-class BadInput(MartedError):
-    """A file, argument or value given to marted that it cannot use (the CLI exits 2)."""
-
-
-class DeviceError(MartedError):
-    """A device failed; ``device`` names it, the message says what to do."""
-
-    def __init__(self, device: str, message: str) -> None:
-        self.device = device
-        super().__init__(f"{device}: {message}")
-
-
-class DeviceNotFound(DeviceError):
-    """The device (or the library it needs) is not there."""
-
-
-class DeviceDetached(DeviceError):
-    """The device went away during a run."""
-
-
-class DeviceTimeout(DeviceError):
-    """The device stopped answering."""
-
-
-class ProtocolError(MartedError):
-    """Bytes on a wire that do not follow the protocol."""
 
 
 @runtime_checkable

@@ -31,7 +31,7 @@ import structlog
 from websockets.typing import Subprotocol
 
 from marted.config import Config
-from marted.hal import MartedError
+from marted.errors import MartedError
 from marted.io.recorder import ChannelSchema
 
 log = structlog.get_logger(__name__)

@@ -40,7 +40,7 @@ from google.protobuf.message import DecodeError
 from marted.arena import ArenaMap
 from marted.clock import ManualClock
 from marted.config import Config
-from marted.hal import BadInput, MartedError
+from marted.errors import BadInput, MartedError
 from marted.io import foxglove as fx
 from marted.io.recorder import RecordedMessage, Recording, read_recording
 from marted.localization.matching import Localizer

@@ -22,7 +22,8 @@ from marted.clock import LoopClock
 from marted.config import Config
 from marted.daemon import Daemon
 from marted.drivers.blocking import run_blocking
-from marted.hal import DeviceError, MartedError, open_devices
+from marted.errors import DeviceError, MartedError
+from marted.hal import open_devices
 from marted.io.recorder import Recorder
 from marted.mission import Mission, MissionResult
 from marted.operator.protocol import Command, Outcome, Telemetry

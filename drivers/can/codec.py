@@ -20,7 +20,7 @@ from typing import Any
 
 import cantools
 
-from marted.hal import DeviceNotFound, ProtocolError
+from marted.errors import DeviceNotFound, ProtocolError
 
 DRIVE_COMMAND_ID = 0x100
 WHEEL_ODOMETRY_ID = 0x181

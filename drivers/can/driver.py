@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 import can
 
 from marted.clock import sleep_until
-from marted.hal import DeviceNotFound
+from marted.errors import DeviceNotFound
 from marted.messages import DriveCommand, WheelOdometry
 
 from ..blocking import run_blocking

@@ -32,7 +32,7 @@ import structlog
 
 from marted.clock import Clock, sleep_until, within
 from marted.config import Config
-from marted.hal import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout, MartedError
+from marted.errors import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout, MartedError
 from marted.messages import LidarScan
 
 from .codec import (

@@ -13,7 +13,7 @@ Wire facts (hardware.md section 3):
 * intensity commands (GE/ME, HE/NE) send every echo as distance then intensity, 3 chars each
   (UTM-30LX-EW communication protocol specification, the GE/ME and HE/NE commands).
 
-Every error raised here is a :class:`ScipError` (a :class:`marted.hal.ProtocolError`).
+Every error raised here is a :class:`ScipError` (a :class:`marted.errors.ProtocolError`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from marted.hal import ProtocolError
+from marted.errors import ProtocolError
 from marted.messages import RangeCode
 
 LF = 0x0A

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from marted.clock import within
-from marted.hal import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout
+from marted.errors import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout
 from marted.messages import ImuSample
 
 from ..blocking import run_blocking

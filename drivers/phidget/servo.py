@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from marted.hal import DeviceDetached, DeviceError
+from marted.errors import DeviceDetached, DeviceError
 from marted.messages import GimbalState
 
 from ..blocking import run_blocking

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 
 from marted.attitude import ahrs
 from marted.attitude.zeroing import RoverMoving, calibrate
-from marted.hal import BadInput
+from marted.errors import BadInput
 from marted.messages import ImuSample
 
 if TYPE_CHECKING:

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 from marted.attitude.ahrs import check_sample, gravity_roll_pitch
 from marted.attitude.rotation import Vec3
-from marted.hal import MartedError
+from marted.errors import MartedError
 from marted.messages import ImuSample
 
 if TYPE_CHECKING:

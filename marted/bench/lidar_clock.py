@@ -58,7 +58,7 @@ async def _check(duration_s: float, drift_ppm: float, send_delay_ms: tuple[float
                  boot_s: float, seed: int) -> ClockCheck:
     from marted.drivers.hokuyo.client import HokuyoLidar
     from marted.drivers.hokuyo.emulator import ScipEmulator, SyntheticScanSource
-    from marted.hal import DeviceError
+    from marted.errors import DeviceError
 
     wall0 = time.monotonic()
     clock = LoopClock(asyncio.get_running_loop())

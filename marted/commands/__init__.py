@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from marted.config import Config, ConfigError, load
-from marted.hal import BadInput
+from marted.errors import BadInput
 
 DEFAULT_CONFIG = "configs/sim.toml"
 # Seeds feed numpy's generators, which take non-negative integers.

@@ -46,7 +46,7 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
-from marted.hal import BadInput
+from marted.errors import BadInput
 from marted.messages import Cell, OccupancyGrid
 
 CLASS_VALUES: dict[str, int] = {"free": 254, "convex": 0, "concave": 50, "unknown": 205}

@@ -75,7 +75,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from marted.clock import Clock
 from marted.config import Config, state_path
-from marted.hal import BadInput, MartedError
+from marted.errors import BadInput, MartedError
 from marted.io import foxglove as fx
 from marted.messages import (
     Attitude,

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from marted.hal import BadInput
+from marted.errors import BadInput
 from marted.messages import FloatArray
 
 UTM_STEPS = 1081

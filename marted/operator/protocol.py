@@ -33,7 +33,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from marted.hal import BadInput, MartedError
+from marted.errors import BadInput, MartedError
 
 MAGIC = b"MT"
 VERSION = 1

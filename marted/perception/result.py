@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from marted.hal import MartedError
+from marted.errors import MartedError
 from marted.messages import FloatArray, Obstacle
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from marted.config import PlanningConfig, RoverConfig
-from marted.hal import MartedError
+from marted.errors import MartedError
 from marted.messages import Cell, OccupancyGrid, Waypoint
 from marted.planning.astar import (
     ANY_HEADING,

@@ -36,7 +36,7 @@ import math
 
 from marted.clock import Clock, VirtualTimeLoop, sleep_until
 from marted.config import Config
-from marted.hal import DeviceDetached, DeviceError, DeviceTimeout
+from marted.errors import DeviceDetached, DeviceError, DeviceTimeout
 from marted.messages import DriveCommand, GimbalState, ImuSample, LidarScan, WheelOdometry
 from marted.sim.rig import SimRig
 

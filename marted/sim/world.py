@@ -36,7 +36,7 @@ from scipy import ndimage
 
 from marted.arena import ArenaMap
 from marted.config import Config, ConfigError
-from marted.hal import BadInput
+from marted.errors import BadInput
 
 if TYPE_CHECKING:
     from marted.sim.raycast import Scene

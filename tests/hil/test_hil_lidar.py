@@ -17,7 +17,8 @@ from marted.clock import LoopClock
 from marted.config import Config
 from marted.drivers.hokuyo.client import HokuyoLidar
 from marted.drivers.hokuyo.codec import TIMESTAMP_MODULUS
-from marted.hal import DeviceError, Lidar
+from marted.errors import DeviceError
+from marted.hal import Lidar
 from marted.messages import RangeCode
 
 pytestmark = pytest.mark.hil

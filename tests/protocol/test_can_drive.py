@@ -27,7 +27,8 @@ from marted.config import Config
 from marted.drivers.can.codec import DriveCodec
 from marted.drivers.can.driver import CanDrive, open_bus
 from marted.drivers.can.emulator import MotorControllerEmulator, SlcanAdapter, WheelModel
-from marted.hal import DeviceNotFound, Drive
+from marted.errors import DeviceNotFound
+from marted.hal import Drive
 from marted.messages import DriveCommand
 
 ROOT = Path(__file__).resolve().parents[2]

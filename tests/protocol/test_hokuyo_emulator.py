@@ -30,7 +30,8 @@ from marted.drivers.hokuyo.emulator import (
     SimScanSource,
     SyntheticScanSource,
 )
-from marted.hal import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout, Lidar
+from marted.errors import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout
+from marted.hal import Lidar
 from marted.messages import LidarScan, RangeCode
 
 SILENCE_MS = 300

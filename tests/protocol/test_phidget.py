@@ -24,7 +24,8 @@ from marted.clock import LoopClock
 from marted.config import Config
 from marted.drivers.phidget.imu import DeviceClock, PhidgetImu
 from marted.drivers.phidget.servo import PhidgetGimbal, SlewAxis
-from marted.hal import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout, Gimbal, Imu
+from marted.errors import DeviceDetached, DeviceError, DeviceNotFound, DeviceTimeout
+from marted.hal import Gimbal, Imu
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -246,7 +247,7 @@ def test_without_libusb_the_error_names_apt_get_real_library(tmp_path: Path) -> 
         "from marted.clock import LoopClock\n"
         "from marted.config import Config\n"
         "from marted.drivers.phidget.imu import PhidgetImu\n"
-        "from marted.hal import DeviceNotFound\n"
+        "from marted.errors import DeviceNotFound\n"
         "async def main():\n"
         "    imu = PhidgetImu(Config(), LoopClock(asyncio.get_running_loop()))\n"
         "    try:\n"

@@ -12,7 +12,7 @@ import pytest
 from marted import hal
 from marted.clock import LoopClock, run
 from marted.config import Config, ConfigError
-from marted.hal import DeviceDetached, DeviceError, DeviceTimeout
+from marted.errors import DeviceDetached, DeviceError, DeviceTimeout
 from marted.messages import DriveCommand, RangeCode
 from marted.sim.backends import SimDrive, SimGimbal, SimImu, SimLidar
 from marted.sim.rig import SimRig, start_pose

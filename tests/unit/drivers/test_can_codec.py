@@ -29,7 +29,7 @@ from marted.drivers.can.codec import (
     frame_crc,
     wrap_delta,
 )
-from marted.hal import DeviceNotFound, ProtocolError
+from marted.errors import DeviceNotFound, ProtocolError
 
 DBC = Path(__file__).resolve().parents[3] / "configs" / "marted_drive.dbc"
 _CODEC = DriveCodec.from_file(DBC)  # for the property tests (no function-scoped fixtures there)

@@ -44,7 +44,7 @@ from marted.drivers.hokuyo.codec import (
     parse_reply,
     sum_char,
 )
-from marted.hal import ProtocolError
+from marted.errors import ProtocolError
 from marted.messages import RangeCode
 
 PP_REPLY = (b"PP\n00P\nMODL:UTM-30LX-EW;I\nDMIN:23;7\nDMAX:60000;J\nARES:1440;^\nAMIN:0;?\n"
