@@ -15,6 +15,31 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 
+# UTM-30LX-EW step geometry (hardware.md section 2): steps 0..1080, step i at
+# ``(i - 540) * 2 pi / 1440`` counter-clockwise about the sensor z axis, step 540 along sensor x.
+LIDAR_STEPS = 1081
+LIDAR_FRONT_STEP = 540
+LIDAR_STEPS_PER_REV = 1440
+LIDAR_STEP_RAD = 2.0 * math.pi / LIDAR_STEPS_PER_REV
+
+
+def lidar_step_angles_rad(steps: int = LIDAR_STEPS, first_step: int = 0) -> FloatArray:
+    """Beam angles of ``steps`` consecutive steps starting at ``first_step``."""
+    idx = np.arange(first_step, first_step + steps, dtype=np.float64)
+    out: FloatArray = (idx - LIDAR_FRONT_STEP) * LIDAR_STEP_RAD
+    return out
+
+
+def wrap_pi(a_rad: float) -> float:
+    """An angle in [-pi, pi)."""
+    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def wrap_pi_array(a_rad: FloatArray) -> FloatArray:
+    """Element-wise :func:`wrap_pi`."""
+    out: FloatArray = (a_rad + np.pi) % (2.0 * np.pi) - np.pi
+    return out
+
 
 def rot_x(a: float) -> FloatArray:
     c, s = math.cos(a), math.sin(a)
