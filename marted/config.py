@@ -226,15 +226,24 @@ BudgetMs = Annotated[float, Field(ge=0.01, le=60_000.0)]
 
 
 class TasksConfig(Section):
-    attitude_period_ms: PeriodMs = 16.0
+    # The attitude task runs at the IMU's own pace (imu.data_interval_ms), the LIDAR task at the
+    # sensor's (25 ms); the others at these periods.
     gimbal_period_ms: PeriodMs = 100.0
     drive_period_ms: PeriodMs = 50.0
-    localization_period_ms: PeriodMs = 500.0
     watchdog_period_ms: PeriodMs = 250.0
+    telemetry_period_ms: PeriodMs = 500.0
     # A task whose step takes longer than its budget counts an overrun.
     attitude_budget_ms: BudgetMs = 2.0
     gimbal_budget_ms: BudgetMs = 5.0
+    lidar_budget_ms: BudgetMs = 30.0
     drive_budget_ms: BudgetMs = 5.0
+    watchdog_budget_ms: BudgetMs = 5.0
+    telemetry_budget_ms: BudgetMs = 20.0
+    # With no scan wanted the LIDAR link is checked this often; a scan taking longer than the
+    # stall time is a LIDAR fault; odometry older than its stale time while driving a drive fault.
+    lidar_check_ms: PeriodMs = 1000.0
+    lidar_stall_ms: PeriodMs = 2000.0
+    odometry_stale_ms: PeriodMs = 300.0
 
 
 class AttitudeConfig(Section):
@@ -351,6 +360,8 @@ class PerceptionConfig(Section):
     # Both pipelines look this far (horizontally) from the sensor, inside the walls by the margin.
     max_range_m: Annotated[float, Field(gt=0, le=30)] = 4.0
     wall_margin_m: NonNeg = 0.10
+    # The rover's own sweeps: its walls are placed by the tracked pose, a few centimetres off.
+    onboard_wall_margin_m: NonNeg = 0.15
     # Default pipeline: height above / depth below the fitted ground that marks a cell.
     rock_min_height_m: Annotated[float, Field(gt=0, le=0.5)] = 0.045
     crater_min_depth_m: Annotated[float, Field(gt=0, le=0.5)] = 0.025
@@ -640,7 +651,6 @@ class OperatorConfig(Section):
 
 class PathsConfig(Section):
     state_dir: str = "/var/lib/marted"
-    log_dir: str = "/var/log/marted"
 
 
 class LoggingConfig(Section):

@@ -10,6 +10,7 @@ Errors live in :mod:`marted.errors`.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -79,50 +80,61 @@ class Devices:
     gimbal: Gimbal
     lidar: Lidar
     drive: Drive
-    # The simulated world when any backend is simulated (ground truth for tests and summaries).
-    rig: Any = None
 
 
-# name -> "module:factory"; a factory takes (config, clock, rig) and returns the device.
+# A factory builds one device (not yet started) from the config and the clock.
+Factory = Callable[["Config", "Clock"], Any]
+
+# seam -> backend name -> "module:factory" for devices that stand alone.
 BACKENDS: dict[str, dict[str, str]] = {
-    "imu": {"sim": "marted.sim.backends:SimImu", "phidget": "marted.drivers.phidget.imu:PhidgetImu"},
-    "gimbal": {"sim": "marted.sim.backends:SimGimbal",
-               "phidget": "marted.drivers.phidget.servo:PhidgetGimbal"},
-    "lidar": {"sim": "marted.sim.backends:SimLidar", "hokuyo": "marted.drivers.hokuyo.client:HokuyoLidar"},
-    "drive": {"sim": "marted.sim.backends:SimDrive", "can": "marted.drivers.can.driver:CanDrive"},
+    "imu": {"phidget": "marted.drivers.phidget.imu:PhidgetImu"},
+    "gimbal": {"phidget": "marted.drivers.phidget.servo:PhidgetGimbal"},
+    "lidar": {"hokuyo": "marted.drivers.hokuyo.client:HokuyoLidar"},
+    "drive": {"can": "marted.drivers.can.driver:CanDrive"},
 }
+# Backend families share one resource among their devices (the simulator: one simulated world):
+# name -> "module:builder", ``builder(config, clock)`` giving the family's factory per seam.
+FAMILIES: dict[str, str] = {"sim": "marted.sim.backends:factories_from_config"}
 
 
-def _factory(seam: str, name: str) -> Any:
-    try:
-        target = BACKENDS[seam][name]
-    except KeyError as err:
-        raise MartedError(f"no {seam} backend named {name!r}; known: {sorted(BACKENDS[seam])}") from err
+def _import(target: str) -> Any:
     module_name, _, attr = target.partition(":")
     return getattr(importlib.import_module(module_name), attr)
 
 
-def open_imu(config: Config, clock: Clock, rig: Any = None) -> Imu:
-    """Build only the IMU named in ``config.backends`` (gyro zeroing needs nothing else)."""
-    if rig is None and config.backends.imu == "sim":
-        from marted.sim.rig import SimRig
+def _factories(config: Config, clock: Clock, seams: tuple[str, ...],
+               families: Mapping[str, Mapping[str, Factory]] | None) -> dict[str, Factory]:
+    named = {seam: getattr(config.backends, seam) for seam in seams}
+    built: dict[str, Mapping[str, Factory]] = dict(families or {})
+    out: dict[str, Factory] = {}
+    for seam, name in named.items():
+        if name in FAMILIES or name in built:
+            if name not in built:
+                built[name] = _import(FAMILIES[name])(config, clock)
+            out[seam] = built[name][seam]
+            continue
+        try:
+            target = BACKENDS[seam][name]
+        except KeyError as err:
+            known = sorted(set(BACKENDS[seam]) | set(FAMILIES))
+            raise MartedError(f"no {seam} backend named {name!r}; known: {known}") from err
+        out[seam] = _import(target)
+    return out
 
-        rig = SimRig.from_config(config, clock)
-    imu: Imu = _factory("imu", config.backends.imu)(config, clock, rig)
+
+def open_imu(config: Config, clock: Clock, families: Mapping[str, Mapping[str, Factory]] | None = None) -> Imu:
+    """Build only the IMU named in ``config.backends`` (gyro zeroing needs nothing else)."""
+    imu: Imu = _factories(config, clock, ("imu",), families)["imu"](config, clock)
     return imu
 
 
-def open_devices(config: Config, clock: Clock, rig: Any = None) -> Devices:
-    """Build the four devices named in ``config.backends`` (not yet started)."""
-    b = config.backends
-    if rig is None and "sim" in (b.imu, b.gimbal, b.lidar, b.drive):
-        from marted.sim.rig import SimRig
+def open_devices(config: Config, clock: Clock,
+                 families: Mapping[str, Mapping[str, Factory]] | None = None) -> Devices:
+    """Build the four devices named in ``config.backends`` (not yet started).
 
-        rig = SimRig.from_config(config, clock)
-    return Devices(
-        imu=_factory("imu", b.imu)(config, clock, rig),
-        gimbal=_factory("gimbal", b.gimbal)(config, clock, rig),
-        lidar=_factory("lidar", b.lidar)(config, clock, rig),
-        drive=_factory("drive", b.drive)(config, clock, rig),
-        rig=rig,
-    )
+    ``families`` supplies a family's factories ready-made (the simulation harness passes the
+    simulator's, closed over its own world, to score the run against it).
+    """
+    f = _factories(config, clock, ("imu", "gimbal", "lidar", "drive"), families)
+    return Devices(imu=f["imu"](config, clock), gimbal=f["gimbal"](config, clock),
+                   lidar=f["lidar"](config, clock), drive=f["drive"](config, clock))

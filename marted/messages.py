@@ -85,9 +85,11 @@ class LidarScan:
     ranges_m: FloatArray
     codes: UInt8Array
     scan_period_s: float = 0.025
-    # Gimbal angles at the scan's timestamp, filled in by whoever knows them.
+    # Gimbal angles at the scan's timestamp, filled in by whoever knows them (``gimbal_known``):
+    # a sensor on the gimbal that reports them, or the daemon from its servo history.
     gimbal_roll_rad: float = 0.0
     gimbal_pitch_rad: float = 0.0
+    gimbal_known: bool = False
     intensities: FloatArray | None = None
     echo_ranges_m: FloatArray | None = None
     echo_intensities: FloatArray | None = None

@@ -6,7 +6,7 @@ and replanning as new ground comes into view) -> dig -> plan and drive back -> d
 -> repeat while the 10-minute budget still leaves time to come back.
 
 Any fault (stale IMU, lost LIDAR, CAN fault, operator pause or e-stop) interrupts the current
-primitive with :class:`marted.daemon.MissionFault`: the drive is already at zero (the drive task
+primitive with :class:`marted.faults.MissionFault`: the drive is already at zero (the drive task
 sends zero while a fault is active); the mission waits in ``safe_stop`` until the fault clears,
 recovers (zeroes the gyro again after an IMU fault, relocalizes) and runs the step again from
 where the rover is. A fault during the recovery is one more safe stop. An e-stop is final.
@@ -31,8 +31,9 @@ import structlog
 
 from marted.attitude.zeroing import ZeroingError
 from marted.config import Config
-from marted.daemon import Daemon, MissionFault
+from marted.faults import MissionFault
 from marted.planning.planner import PlanResult
+from marted.primitives import Primitives
 
 log = structlog.get_logger(__name__)
 
@@ -120,9 +121,9 @@ class Mission:
     # Faults in a row without a step completing between them before the mission gives up.
     MAX_RECOVERIES_IN_A_ROW = 8
 
-    def __init__(self, daemon: Daemon) -> None:
-        self.d = daemon
-        self.cfg = daemon.config
+    def __init__(self, rover: Primitives) -> None:
+        self.d = rover
+        self.cfg = rover.config
         self.result = MissionResult()
         self.t0_s = 0.0
         self.aborted = False
@@ -250,7 +251,7 @@ class Mission:
         # A detached IMU lost its integration: zero it again before trusting the attitude.
         if needs_zero:
             await self._zero()
-        if self.d.tracker.state is not None:
+        if self.d.tracking:
             await self._relocalize()
 
     async def _zero(self) -> None:

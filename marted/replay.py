@@ -14,7 +14,7 @@ file changed. Messages are taken in log-time order on a :class:`~marted.clock.Ma
   (1e-16 rad) cannot change the answer.
 * **Detections** (``/obstacles``): the default detector also uses the beams that returned
   nothing, which the ``/cloud`` (float32 points) cannot give, so the sweep is rebuilt the way
-  :meth:`Daemon.sweep` built it: the ``/scan`` messages named by ``/sweep``, placed with the
+  :meth:`Primitives.sweep` built it: the ``/scan`` messages named by ``/sweep``, placed with the
   exact body poses and gimbal angles ``/sweep`` holds, through :func:`assemble_sweep` and
   :func:`detect_sweep`. The rebuilt cloud is checked byte for byte against ``/cloud``, and the
   grid marked with the replayed detection against ``/grid``.
@@ -37,20 +37,16 @@ from typing import Any
 import numpy as np
 from google.protobuf.message import DecodeError
 
-from marted.arena import ArenaMap
 from marted.clock import ManualClock
 from marted.config import Config
 from marted.errors import BadInput, MartedError
+from marted.estimator import Estimator
 from marted.io import foxglove as fx
 from marted.io.recorder import RecordedMessage, Recording, read_recording
-from marted.localization.matching import Localizer
 from marted.messages import LidarScan, Obstacle, OccupancyGrid, PointCloud, Waypoint
-from marted.perception.detect import detect_sweep
-from marted.perception.grid import MapFusion, arena_grid
-from marted.perception.result import PerceptionError, arena_region
+from marted.perception.result import PerceptionError
 from marted.perception.sweep import FRONT_STEP, STEP_RAD, BodyPose, assemble_sweep
 from marted.planning.planner import PlanningError
-from marted.planning.replan import Replanner
 
 # The channels a replay reads; every other one is skipped without decoding.
 TOPICS = frozenset({"/scan", "/pose", "/fix/lidar", "/cloud", "/sweep", "/obstacles", "/grid", "/plan"})
@@ -153,14 +149,11 @@ class _Replay:
         self.config = config
         self.tol = tol
         self.clock = ManualClock()
-        self.localizer = Localizer(config)
-        self.replanner = Replanner(config.rover, config.planning)
-        arena = ArenaMap.from_config(config.arena)
-        self.region = arena_region(arena.length_m, arena.width_m, 0.15)
-        self.base_grid = arena_grid(arena, config.perception.grid_resolution_m, config.arena.wall_thickness_m)
+        # The daemon's own estimator core: the same localizer, detector, map fusion and planner.
+        self.core = Estimator(config)
+        self.base_grid = self.core.base_grid
         self.replayed_grid: OccupancyGrid = self.base_grid
         self.grid: OccupancyGrid = self.base_grid  # in force for planning
-        self.fusion = MapFusion(self.base_grid)
         self.scans: dict[int, LidarScan] = {}
         self.last_pose_yaw: float | None = None
         self.cloud: tuple[int, bytes] | None = None
@@ -220,7 +213,7 @@ class _Replay:
             return
         initial = self.last_pose_yaw is None
         hint = None if initial else self.last_pose_yaw
-        fix = self.localizer.fix_scan(scan, initial=initial, yaw_hint_rad=hint)
+        fix = self.core.localize(scan, initial=initial, yaw_hint_rad=hint)
         base = {"t_s": self.now_s, "initial": initial,
                 "recorded": {"x_m": rec.x_m, "y_m": rec.y_m, "yaw_rad": rec.yaw_rad}}
         if not fix.ok:
@@ -260,7 +253,7 @@ class _Replay:
                 else:
                     self.detections.mismatches.append({"t_s": self.now_s, "what": "cloud",
                                                        "detail": "the rebuilt sweep's cloud differs from /cloud"})
-            self.detection = (m.log_time_ns, detect_sweep(sweep, self.config.perception, self.region))
+            self.detection = (m.log_time_ns, self.core.detect(sweep))
         except PerceptionError as err:
             self.detection = (m.log_time_ns, f"replayed detection failed: {err}")
 
@@ -278,7 +271,7 @@ class _Replay:
             s.mismatches.append({**base, "what": pending[1]})
             return
         detection = pending[1]
-        self.replayed_grid = self.fusion.add(detection)
+        self.replayed_grid = self.core.add_detection(detection)
         replayed = list(detection.obstacles)
         problems: list[str] = []
         if len(replayed) != len(recorded):
@@ -324,7 +317,8 @@ class _Replay:
             goal_yaw = recorded[-1].yaw_rad
         goal_xy = (recorded[-1].x_m, recorded[-1].y_m)
         try:
-            result = self.replanner.plan(self.grid, start, goal_xy, goal_yaw)
+            self.core.grid = self.grid
+            result = self.core.plan(start, goal_xy, goal_yaw).result
         except PlanningError as err:
             s.mismatches.append({**base, "what": f"replayed plan raised: {err}"})
             return

@@ -2,7 +2,7 @@
 
 systemd (Type=notify) learns READY only once every device has started and every compiled
 kernel is warm, so a started unit is a rover that can drive. WATCHDOG pings come from the
-watchdog task and only while the tasks are healthy (:meth:`marted.daemon.Daemon._watchdog_step`).
+watchdog task and only while the tasks are healthy (:meth:`marted.steps.DeviceSteps.watchdog`).
 SIGTERM or SIGINT stops the mission, sends zero to the wheels, parks the gimbal and flushes
 the logs before the process exits 0.
 """
@@ -18,12 +18,14 @@ from typing import Any
 
 import structlog
 
+from marted.bus import Bus
 from marted.clock import LoopClock
 from marted.config import Config
 from marted.daemon import Daemon
 from marted.drivers.blocking import run_blocking
 from marted.errors import DeviceError, MartedError
 from marted.hal import open_devices
+from marted.io import record_bus
 from marted.io.recorder import Recorder
 from marted.mission import Mission, MissionResult
 from marted.operator.protocol import Command, Outcome, Telemetry
@@ -67,8 +69,9 @@ class MissionControl:
     then stops pinging and :func:`serve` exits non-zero, so systemd restarts the daemon.
     """
 
-    def __init__(self, daemon: Daemon) -> None:
+    def __init__(self, daemon: Daemon, *, recording: bool = False) -> None:
         self.daemon = daemon
+        self.recording = recording
         self.mission: Mission | None = None
         self.task: asyncio.Task[MissionResult] | None = None
         self.dead: str | None = None
@@ -79,11 +82,12 @@ class MissionControl:
     def start(self) -> bool:
         if self.task is not None and not self.task.done():
             return False
-        if self.daemon.estopped or self.dead is not None:
+        board = self.daemon.board
+        if board.estopped or self.dead is not None:
             return False
-        self.daemon.abort_requested = False
-        self.daemon.paused = False
-        self.mission = Mission(self.daemon)
+        board.abort_requested = False
+        board.paused = False
+        self.mission = Mission(self.daemon.primitives)
         self.task = asyncio.get_running_loop().create_task(self.mission.run(), name="marted.mission")
         self.task.add_done_callback(self._mission_ended)
         return True
@@ -116,7 +120,7 @@ class MissionControl:
             d.pause()
             return Outcome.ACCEPTED
         if command == Command.RESUME:
-            if d.estopped:
+            if d.board.estopped:
                 return Outcome.REFUSED
             d.resume()
             return Outcome.ACCEPTED
@@ -138,7 +142,7 @@ class MissionControl:
 
     def telemetry(self) -> Telemetry:
         d = self.daemon
-        pose = d.tracker.pose()
+        pose = d.core.pose()
         result = self.mission.result if self.mission is not None else None
         elapsed = self.mission.elapsed_s() if self.mission is not None and self.task is not None else 0.0
         duration = d.config.mission.duration_s
@@ -146,8 +150,8 @@ class MissionControl:
             mission_s=elapsed, state=d.state_name,
             x_m=pose.x_m if pose else 0.0, y_m=pose.y_m if pose else 0.0, yaw_rad=pose.yaw_rad if pose else 0.0,
             progress=min(1.0, elapsed / duration), loads=result.cycles if result else 0,
-            pose_valid=pose is not None, estopped=d.estopped, paused=d.paused,
-            recording=d.recorder is not None)
+            pose_valid=pose is not None, estopped=d.board.estopped, paused=d.board.paused,
+            recording=self.recording)
 
     async def cancel(self) -> None:
         self._stopping = True
@@ -217,13 +221,16 @@ async def serve(config: Config, *, start_mission: bool = True, notifier: Notifie
         run: MissionControl | None = None
         try:
             devices = open_devices(config, clock)
-            daemon = Daemon(config, devices, clock, notifier=notifier, recorder=recorder)
+            bus = Bus()
+            if recorder is not None:
+                record_bus.attach(bus, recorder)
+            daemon = Daemon(config, devices, clock, notifier=notifier, bus=bus)
             notifier.status("warming compiled kernels")
             # In a daemon thread: a stop during start-up need not wait for the compiler.
             await _until_stopped(stop, run_blocking(daemon.warm_up, "marted-warm-up"))
             notifier.status("starting devices")
             await _until_stopped(stop, daemon.start())
-            run = MissionControl(daemon)
+            run = MissionControl(daemon, recording=recorder is not None)
             if config.operator.enabled:
                 from marted.operator.link import OperatorLink
 

@@ -1,7 +1,8 @@
 """One simulated mission end to end: the daemon's own code on the simulated backends.
 
 Used by ``marted sim`` and the sim tests. The simulator's ground truth is read only here, to
-score the run (collisions, localization error, scan-plane tilt); the daemon never sees it.
+score the run (collisions, localization error, scan-plane tilt) against what the daemon
+publishes on its bus; the daemon never sees it.
 """
 
 from __future__ import annotations
@@ -20,13 +21,17 @@ from typing import Any
 import numpy as np
 import structlog
 
-from marted.clock import LoopClock
+from marted import topics
+from marted.bus import Bus
+from marted.clock import LoopClock, hold_time
 from marted.config import Config
 from marted.daemon import Daemon
 from marted.hal import open_devices
+from marted.io import record_bus
 from marted.io.grid import write_grid
 from marted.messages import Cell
 from marted.mission import Mission, MissionResult
+from marted.sim.backends import factories
 from marted.sim.rig import SimRig
 
 log = structlog.get_logger(__name__)
@@ -39,6 +44,24 @@ class SimOutcome:
     mission: MissionResult
     rig: SimRig
     driven_xy: list[tuple[float, float]]
+
+
+class _TruthScores:
+    """Each fix the daemon publishes against the simulator's truth at the scan's time."""
+
+    def __init__(self, rig: SimRig, recorder: Any) -> None:
+        self.rig, self.recorder = rig, recorder
+        self.fix_errors_m: list[float] = []  # the LIDAR's fixed position vs its true one
+        self.track_errors_m: list[float] = []  # the tracked body pose after the fix vs the truth now
+
+    def on_fix(self, e: topics.FixEvent) -> None:
+        _, p = self.rig.sensor_pose_at(e.scan.t_s)
+        self.fix_errors_m.append(math.hypot(e.fix.x_m - float(p[0]), e.fix.y_m - float(p[1])))
+        if self.recorder is not None:  # what the error was scored against, for marted plot
+            self.recorder.lidar_truth(e.scan.t_s, float(p[0]), float(p[1]))
+        if e.pose_after is not None:
+            tr = self.rig.truth()
+            self.track_errors_m.append(math.hypot(e.pose_after.x_m - tr.x_m, e.pose_after.y_m - tr.y_m))
 
 
 def _true_scan_tilt_deg(rig: SimRig, t_s: float) -> float:
@@ -62,7 +85,8 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
 
         stack = EmulatorStack(config, clock, rig)
         config = await stack.start()
-    devices = open_devices(config, clock, rig)
+    devices = open_devices(config, clock, {"sim": factories(rig)})
+    bus = Bus()
     recorder = None
     if record_dir is not None or config.live.enabled:
         from marted.io.recorder import Recorder
@@ -74,6 +98,7 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         if record_dir is not None:
             recorder.open()
         recorder.attach_structlog()
+        record_bus.attach(bus, recorder)
         if config.live.enabled:
             from marted.live import LiveServer
 
@@ -101,12 +126,15 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
             signals.append(sig)
         except (ValueError, RuntimeError):  # not the main thread: the caller handles signals
             pass
-    daemon = Daemon(config, devices, clock, recorder=recorder)
-    daemon.warm_up()
+    daemon = Daemon(config, devices, clock, bus=bus)
+    scores = _TruthScores(rig, recorder)
+    bus.subscribe(topics.FIX, scores.on_fix)
+    with hold_time(loop):  # compiling kernels (a cold cache on a busy machine) is not a stall
+        daemon.warm_up()
     driven: list[tuple[float, float]] = []
     tilts: list[float] = []
     await daemon.start()
-    mission = Mission(daemon)
+    mission = Mission(daemon.primitives)
 
     async def sample_truth() -> None:
         while True:
@@ -115,7 +143,7 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
             driven.append((s.x_m, s.y_m))
             if recorder is not None:
                 recorder.truth(clock.now_s(), s.x_m, s.y_m, s.yaw_rad, s.roll_rad, s.pitch_rad)
-            if daemon.level_intended:
+            if daemon.primitives.level_intended:
                 tilts.append(_true_scan_tilt_deg(rig, clock.now_s()))
 
     sampler = asyncio.create_task(sample_truth(), name="sim.truth")
@@ -162,10 +190,10 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         "ended": result.ended,
         "signal": interrupted[0] if interrupted else None,
         # The localizer's error: each fix (the LIDAR's pose) against the LIDAR's true position.
-        "max_localization_error_m": round(max(m.fix_errors_m, default=math.nan), 4),
-        "rms_localization_error_m": round(math.sqrt(float(np.mean(np.square(m.fix_errors_m))))
-                                          if m.fix_errors_m else math.nan, 5),
-        "max_tracking_error_m": round(max(m.track_errors_m, default=math.nan), 4),
+        "max_localization_error_m": round(max(scores.fix_errors_m, default=math.nan), 4),
+        "rms_localization_error_m": round(math.sqrt(float(np.mean(np.square(scores.fix_errors_m))))
+                                          if scores.fix_errors_m else math.nan, 5),
+        "max_tracking_error_m": round(max(scores.track_errors_m, default=math.nan), 4),
         "max_scan_tilt_deg": round(max(tilts, default=math.nan), 3),
         "p99_scan_tilt_deg": round(float(np.percentile(tilts, 99)) if tilts else math.nan, 3),
         "fixes": m.fixes,
@@ -198,10 +226,10 @@ def render_map(outcome: SimOutcome, stem: Path, formats: tuple[str, ...] = ("png
     fig, ax = world_figure(outcome.rig.world, px_per_m, title=(
         f"seed {s['seed']}: {s['cycles']} cycles, {s['collisions']} collisions, mission {s['mission_s']:.0f} s, "
         f"max fix error {1000 * s['max_localization_error_m']:.1f} mm"))
-    grid = outcome.daemon.grid
+    grid = outcome.daemon.core.grid
     res = grid.resolution_m
     # What the rover mapped beyond the known arena: convex red, concave blue, unknown grey.
-    changed = grid.cells != outcome.daemon.base_grid.cells
+    changed = grid.cells != outcome.daemon.core.base_grid.cells
     classes = np.full(grid.cells.shape, np.nan)
     for k, cls in enumerate((Cell.CONVEX, Cell.CONCAVE, Cell.UNKNOWN)):
         classes[changed & (grid.cells == cls)] = k
@@ -235,4 +263,4 @@ def write_outputs(outcome: SimOutcome, out_dir: Path, formats: tuple[str, ...] =
     except FiguresUnavailable as err:  # a rover install without the plots extra: the rest still counts
         log.warning("no_map_figure", error=str(err))
     # The map the rover built, in the format ``marted plan --map`` reads (ROS map_server + classes).
-    write_grid(out_dir / "grid.yaml", outcome.daemon.grid)
+    write_grid(out_dir / "grid.yaml", outcome.daemon.core.grid)

@@ -148,7 +148,7 @@ def gimbal_pitch_schedule(config: Config, offsets_rad: np.ndarray, roll_est_rad:
     apart far out, which hidden-ground cues read as crater shadows.)
     """
     from marted.attitude.sass import solve
-    from marted.daemon import SWEEP_TAIL_SCANS
+    from marted.primitives import SWEEP_TAIL_SCANS
     from marted.sim.servo_model import GimbalServos
 
     scan_s = 0.025

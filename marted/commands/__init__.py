@@ -53,8 +53,7 @@ def default_config() -> Config:
     def rooted(p: str) -> str:
         return p if Path(p).is_absolute() else str(REPO_ROOT / p)
 
-    return config.with_updates(paths={"state_dir": rooted(config.paths.state_dir),
-                                      "log_dir": rooted(config.paths.log_dir)},
+    return config.with_updates(paths={"state_dir": rooted(config.paths.state_dir)},
                                can={"dbc_path": rooted(config.can.dbc_path)})
 
 

@@ -31,7 +31,12 @@ async def zero_and_save(config: Any, write: bool = True, rig: Any = None) -> dic
 
     clock = LoopClock(asyncio.get_running_loop())
     # Only the IMU is built: zeroing needs no LIDAR, servo or CAN (nor the DBC file).
-    imu = open_imu(config, clock, rig)
+    families = None
+    if rig is not None:
+        from marted.sim.backends import factories
+
+        families = {"sim": factories(rig)}
+    imu = open_imu(config, clock, families)
     await imu.start()
     try:
         cal = await zero_gyro(imu, config.attitude, clock)

@@ -1,32 +1,16 @@
 """The simulated devices behind the four seams of :mod:`marted.hal`: SimImu, SimGimbal, SimLidar, SimDrive.
 
-Each takes ``(config, clock, rig)`` like every backend and implements its protocol exactly; the
-daemon cannot tell them from the hardware. They share one :class:`~marted.sim.rig.SimRig` (one
-world, one rover). Timing comes from the injected clock: a reader sleeps (``asyncio.sleep``) to
-the next sample or scan time, so on :class:`marted.clock.VirtualTimeLoop` a 10-minute mission
-runs in seconds and on a real loop it runs in real time.
-
-* **SimImu**: a sample every ``imu.data_interval_ms`` (16 ms) with device timestamps, none
-  dropped (a late reader gets the backlog in order). ``zero_gyro`` takes
-  ``sim.imu.zero_duration_ms`` and leaves the residual bias of the model.
-* **SimGimbal**: the servo slew model (:mod:`marted.sim.servo_model`); ``state()`` is the modelled
-  angle now, as for the real servos, which report no position.
-* **SimLidar**: a scan every 25 ms on the grid ``k * 25 ms``, cast from the sensor pose at its
-  timestamp (rover pose, mount, gimbal angles), with the gimbal angles filled in and a 24-bit
-  millisecond device timestamp latched at step 0. A reader that falls behind gets the newest
-  scan due (a live stream has no backlog of the past here); skipped scans are counted.
-* **SimDrive**: commands to the motor-controller model, odometry back; deadman after
-  ``sim.drive.deadman_ms``.
-
-Faults (``sim.faults``): IMU detach -> ``read()`` raises DeviceDetached (samples queued before it
-are delivered first), re-attach restarts the device; LIDAR disconnect -> ``scan()`` raises
-DeviceDetached, then DeviceTimeout after ``lidar.silence_timeout_ms`` while it lasts, then scans
-resume; CAN silence -> commands are lost (the deadman stops the wheels) and ``odometry()`` stays
-at the last frame received.
-
-Fidelity: no USB, Ethernet or CAN framing (the real transports have their own emulators in
-``marted.drivers``); no transfer latency; faults are clean on/off windows (no partial frames,
-no flapping).
+They implement the seams' protocols exactly, so the daemon cannot tell them from the hardware.
+:func:`factories` closes them over one :class:`~marted.sim.rig.SimRig` (one world, one rover):
+the registry's ``sim`` family builds its own, the simulation harness passes the one it scores.
+Time comes from the injected clock (readers sleep to the next sample or scan), so on
+:class:`marted.clock.VirtualTimeLoop` a 10-minute mission runs in seconds. The IMU gives a
+sample every 16 ms, none dropped; the servos follow the slew model and report no position; the
+LIDAR a scan every 25 ms on the grid ``k * 25 ms``, cast from the sensor pose at its time stamp,
+gimbal angles filled in (a late reader gets the newest scan due); the drive the motor-controller
+model with its deadman. Faults (``sim.faults``) are clean on/off windows: detach, silence, stuck
+or garbage as :mod:`marted.sim.rig` schedules them. No USB, Ethernet or CAN framing here: the
+real transports have their own emulators in ``marted.drivers``.
 """
 
 from __future__ import annotations
@@ -37,23 +21,21 @@ import math
 from marted.clock import Clock, VirtualTimeLoop, sleep_until
 from marted.config import Config
 from marted.errors import DeviceDetached, DeviceError, DeviceTimeout
+from marted.geometry import LIDAR_FRONT_STEP, LIDAR_STEP_RAD
+from marted.hal import Factory
 from marted.messages import DriveCommand, GimbalState, ImuSample, LidarScan, WheelOdometry
 from marted.sim.rig import SimRig
 
 _SCAN_PERIOD_S = 0.025
-_STEP_RAD = 2.0 * math.pi / 1440.0
-_FRONT_STEP = 540
-
-
-def _rig(config: Config, clock: Clock, rig: SimRig | None) -> SimRig:
-    return rig if rig is not None else SimRig.from_config(config, clock)
+_STEP_RAD = LIDAR_STEP_RAD
+_FRONT_STEP = LIDAR_FRONT_STEP
 
 
 class SimImu:
     """The simulated Phidgets 1044 (see the module docstring)."""
 
-    def __init__(self, config: Config, clock: Clock, rig: SimRig | None = None) -> None:
-        self.rig = _rig(config, clock, rig)
+    def __init__(self, config: Config, clock: Clock, rig: SimRig) -> None:
+        self.rig = rig
         self.clock = clock
         self.data_interval_ms = config.imu.data_interval_ms
         self._stale_s = config.imu.stale_after_ms * 1e-3
@@ -107,8 +89,8 @@ class SimImu:
 class SimGimbal:
     """The two simulated mount servos."""
 
-    def __init__(self, config: Config, clock: Clock, rig: SimRig | None = None) -> None:
-        self.rig = _rig(config, clock, rig)
+    def __init__(self, config: Config, clock: Clock, rig: SimRig) -> None:
+        self.rig = rig
         self.clock = clock
         self._engaged = False
 
@@ -136,8 +118,8 @@ class SimGimbal:
 class SimLidar:
     """The simulated UTM-30LX-EW streaming scans."""
 
-    def __init__(self, config: Config, clock: Clock, rig: SimRig | None = None) -> None:
-        self.rig = _rig(config, clock, rig)
+    def __init__(self, config: Config, clock: Clock, rig: SimRig) -> None:
+        self.rig = rig
         self.clock = clock
         self.first_step = config.lidar.first_step
         self.last_step = config.lidar.last_step
@@ -219,14 +201,15 @@ class SimLidar:
             scan_period_s=_SCAN_PERIOD_S,
             gimbal_roll_rad=g_roll,
             gimbal_pitch_rad=g_pitch,
+            gimbal_known=True,
         )
 
 
 class SimDrive:
     """The simulated motor controllers on the (simulated) CAN bus."""
 
-    def __init__(self, config: Config, clock: Clock, rig: SimRig | None = None) -> None:
-        self.rig = _rig(config, clock, rig)
+    def __init__(self, config: Config, clock: Clock, rig: SimRig) -> None:
+        self.rig = rig
         self.clock = clock
         self._started = False
         self.lost_commands = 0
@@ -259,3 +242,18 @@ class SimDrive:
             frozen = self.rig.odometry_before_silence()
             return WheelOdometry(frozen.t_s, frozen.left_m, frozen.right_m, 0.0, 0.0, (*frozen.faults, down))
         return self.rig.odometry(now)
+
+
+def factories(rig: SimRig) -> dict[str, Factory]:
+    """The four simulated devices' factories, closed over one simulated world."""
+    return {
+        "imu": lambda config, clock: SimImu(config, clock, rig),
+        "gimbal": lambda config, clock: SimGimbal(config, clock, rig),
+        "lidar": lambda config, clock: SimLidar(config, clock, rig),
+        "drive": lambda config, clock: SimDrive(config, clock, rig),
+    }
+
+
+def factories_from_config(config: Config, clock: Clock) -> dict[str, Factory]:
+    """The ``sim`` backend family of :mod:`marted.hal`: a world of its own from the config."""
+    return factories(SimRig.from_config(config, clock))

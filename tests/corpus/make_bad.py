@@ -67,7 +67,7 @@ def main() -> None:
     _write("config/wrong_type.toml", '[rover]\nlength_m = "long"\n')
     _write("config/nan.toml", "[rover]\nlength_m = nan\n")
     _write("config/huge_arena.toml", "[arena]\nlength_m = 1e308\n")
-    _write("config/tiny_period.toml", "[tasks]\nattitude_period_ms = 1e-6\n")
+    _write("config/tiny_period.toml", "[tasks]\ngimbal_period_ms = 1e-6\n")
     _write("config/tiny_resolution.toml", "[perception]\ngrid_resolution_m = 1e-6\n")
     _write("config/truncated.toml", "[rover\nlength_m = 0.")
     _write("config/negative_seed.toml", "[sim]\nseed = -1\n")

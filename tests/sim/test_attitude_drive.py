@@ -24,6 +24,7 @@ from marted.clock import LoopClock, run
 from marted.commands.zero_gyro import zero_and_save
 from marted.config import Config
 from marted.messages import DriveCommand, ImuSample
+from marted.sim.backends import factories
 from marted.sim.rig import SimRig
 from marted.sim.world import World
 
@@ -93,7 +94,7 @@ def test_zero_gyro_refuses_while_the_rover_drives(tmp_path: Path) -> None:
     async def main() -> str:
         clock = LoopClock(asyncio.get_running_loop())
         rig = SimRig.from_config(config, clock, World.generate(config, 3))
-        devices = hal.open_devices(config, clock, rig)
+        devices = hal.open_devices(config, clock, {"sim": factories(rig)})
         await devices.imu.start()
         await devices.drive.start()
 
@@ -121,7 +122,7 @@ def test_zero_gyro_refuses_while_the_rover_drives(tmp_path: Path) -> None:
 
 def test_zero_gyro_cli_on_the_simulator(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     toml = tmp_path / "sim.toml"
-    toml.write_text(f'[paths]\nstate_dir = "{tmp_path / "state"}"\nlog_dir = "{tmp_path / "log"}"\n'
+    toml.write_text(f'[paths]\nstate_dir = "{tmp_path / "state"}"\n'
                     '[sim.start]\nx_m = 0.8\ny_m = 1.89\nyaw_deg = 0.0\n')
     assert cli.main(["zero-gyro", "--config", str(toml)]) == 0
     report = json.loads(capsys.readouterr().out)

@@ -65,13 +65,13 @@ class Watch:
 
 def _log(d: Daemon, rig: SimRig, watch: Watch) -> None:
     """Log every state change of the daemon and every command reaching the controllers."""
-    set_state = d.set_state
+    set_state = d.primitives.set_state
 
     def state(name: str, detail: str = "") -> None:
         watch.states.append((d.clock.now_s(), name))
         set_state(name, detail)
 
-    d.set_state = state  # type: ignore[method-assign]
+    d.primitives.set_state = state  # type: ignore[method-assign]
     _log_commands(rig, watch)
 
 
@@ -100,7 +100,7 @@ def _inject(d: Daemon, rig: SimRig, kind: str, watch: Watch, length_s: float = F
     now = d.clock.now_s()
     watch.injected.append((now, kind))
     if kind == "no_path":
-        plan = d.replanner.plan
+        plan = d.core.replanner.plan
         until = now + length_s
 
         def refuse(*args: object) -> PlanResult:
@@ -108,7 +108,7 @@ def _inject(d: Daemon, rig: SimRig, kind: str, watch: Watch, length_s: float = F
                 return PlanResult(False, 0, (), 0.0, 0, 0.0, 0, "goal enclosed (injected)")
             return plan(*args)  # type: ignore[arg-type]
 
-        d.replanner.plan = refuse  # type: ignore[method-assign]
+        d.core.replanner.plan = refuse  # type: ignore[method-assign]
         return
     if kind == "lidar_stall":
         # Idle, the LIDAR is checked every second and a scan may take 2 s: a shorter stall that
@@ -242,7 +242,7 @@ def test_motion_while_zeroing_is_waited_out() -> None:
     _check_common(out, watch)
     # Zeroing waited for the shaking to end, then zeroed and the mission went on.
     assert localized and localized[0] > watch.injected[0][0] + FAULT_S
-    assert out.daemon.calibration is not None and out.mission.cycles >= 1
+    assert out.daemon.core.calibration is not None and out.mission.cycles >= 1
 
 
 def test_motion_that_never_stops_ends_the_mission_with_the_reason() -> None:

@@ -162,7 +162,7 @@ def test_mission_through_the_real_drivers_and_emulators() -> None:
     # The rover drove on CAN commands (it moved, by ground truth), and odometry came back over CAN.
     xs = [x for x, _ in out.driven_xy]
     assert max(xs) - min(xs) > 0.3
-    assert out.daemon.odometry is not None and abs(out.daemon.odometry.left_m) > 1.0
+    assert out.daemon.core.odometry is not None and abs(out.daemon.core.odometry.left_m) > 1.0
 
 
 def test_duration_shorter_than_a_cycle_stops_at_the_duration() -> None:

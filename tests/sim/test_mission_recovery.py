@@ -13,10 +13,12 @@ from typing import Any
 from marted import clock
 from marted.config import Config, load
 from marted.control import wrap_pi
-from marted.daemon import Daemon, MissionFault
+from marted.daemon import Daemon
+from marted.faults import MissionFault
 from marted.hal import open_devices
 from marted.messages import Cell, Waypoint
 from marted.mission import Mission
+from marted.sim.backends import factories
 from marted.sim.rig import SimRig
 
 
@@ -32,15 +34,15 @@ def _scenario(body: Callable[[Daemon, Mission, SimRig], Awaitable[Any]],
         loop = asyncio.get_running_loop()
         clk = clock.LoopClock(loop)
         rig = SimRig.from_config(config, clk)
-        d = Daemon(config, open_devices(config, clk, rig), clk)
+        d = Daemon(config, open_devices(config, clk, {"sim": factories(rig)}), clk)
         d.warm_up()
         await d.start()
         try:
-            m = Mission(d)
-            await d.zero_gyro()
-            assert (await d.localize(initial=True)).ok
-            p = d.pose()
-            await d.drive_leg((p.x_m, p.y_m), start_xy)
+            m = Mission(d.primitives)
+            await d.primitives.zero_gyro()
+            assert (await d.primitives.localize(initial=True)).ok
+            p = d.primitives.pose()
+            await d.primitives.drive_leg((p.x_m, p.y_m), start_xy)
             return await body(d, m, rig)
         finally:
             await d.stop()
@@ -49,11 +51,11 @@ def _scenario(body: Callable[[Daemon, Mission, SimRig], Awaitable[Any]],
 
 
 def _block(d: Daemon, x0_m: float, x1_m: float, y0_m: float, y1_m: float) -> None:
-    cells = d.grid.cells.copy()
-    r0, c0 = d.grid.cell_of(x0_m, y0_m)
-    r1, c1 = d.grid.cell_of(x1_m, y1_m)
+    cells = d.core.grid.cells.copy()
+    r0, c0 = d.core.grid.cell_of(x0_m, y0_m)
+    r1, c1 = d.core.grid.cell_of(x1_m, y1_m)
     cells[r0:r1 + 1, c0:c1 + 1] = Cell.CONVEX
-    d.grid = replace(d.grid, cells=cells)
+    d.core.grid = replace(d.core.grid, cells=cells)
 
 
 def test_back_up_reverses_to_a_place_to_turn_without_turning() -> None:
@@ -62,19 +64,19 @@ def test_back_up_reverses_to_a_place_to_turn_without_turning() -> None:
     # rover cannot turn there. Backing up must take it straight back, still facing +x, to a
     # place it can turn, without contact.
     async def body(d: Daemon, m: Mission, rig: SimRig) -> tuple[bool, bool, bool, float, float, float, int]:
-        await d.turn_to(0.0)
-        await d.localize(initial=False)
-        p = d.pose()
-        cells = d.base_grid.cells.copy()
-        r, c = d.base_grid.cell_of(p.x_m + 0.55 + 0.05, p.y_m)
+        await d.primitives.turn_to(0.0)
+        await d.primitives.localize(initial=False)
+        p = d.primitives.pose()
+        cells = d.core.base_grid.cells.copy()
+        r, c = d.core.base_grid.cell_of(p.x_m + 0.55 + 0.05, p.y_m)
         cells[r - 1:r + 1, c - 1:c + 1] = Cell.CONVEX
-        d.grid = replace(d.base_grid, cells=cells)
+        d.core.grid = replace(d.core.base_grid, cells=cells)
         before = rig.truth()
-        could_turn = d.can_turn_at(p.x_m, p.y_m)
+        could_turn = d.primitives.can_turn_at(p.x_m, p.y_m)
         moved = await m._back_up([])
-        after = d.pose()
+        after = d.primitives.pose()
         truth = rig.truth()
-        return (could_turn, moved, d.can_turn_at(after.x_m, after.y_m), truth.x_m - before.x_m,
+        return (could_turn, moved, d.primitives.can_turn_at(after.x_m, after.y_m), truth.x_m - before.x_m,
                 truth.y_m - before.y_m, wrap_pi(truth.yaw_rad - before.yaw_rad), len(rig.collisions))
 
     could_turn, moved, can_turn_now, dx, dy, dyaw, collisions = _scenario(body, start_xy=(1.1, 1.9))
@@ -90,14 +92,14 @@ def test_back_up_reverses_to_a_place_to_turn_without_turning() -> None:
 
 def test_a_small_turn_brings_the_rover_back_onto_the_lattice_where_it_cannot_spin() -> None:
     async def body(d: Daemon, m: Mission, rig: SimRig) -> tuple[bool, bool, float, float, int]:
-        await d.turn_to(math.radians(12.0))
-        p = d.pose()
+        await d.primitives.turn_to(math.radians(12.0))
+        p = d.primitives.pose()
         # A post 0.56 m to the left: inside the turn circle's reach, clear of a 12 deg turn back.
         _block(d, p.x_m - 0.02, p.x_m + 0.02, p.y_m + 0.58, p.y_m + 0.62)
-        could_spin = d.can_turn_at(p.x_m, p.y_m)
-        small_ok = d.can_rotate(p.x_m, p.y_m, p.yaw_rad, 0.0)
+        could_spin = d.primitives.can_turn_at(p.x_m, p.y_m)
+        small_ok = d.primitives.can_rotate(p.x_m, p.y_m, p.yaw_rad, 0.0)
         await m._snap_to_lattice()
-        after = d.pose()
+        after = d.primitives.pose()
         return could_spin, small_ok, math.degrees(after.yaw_rad), math.hypot(after.x_m - p.x_m,
                                                                             after.y_m - p.y_m), len(rig.collisions)
 
@@ -109,8 +111,8 @@ def test_a_small_turn_brings_the_rover_back_onto_the_lattice_where_it_cannot_spi
 
 def test_a_blocked_turn_back_is_not_taken() -> None:
     async def body(d: Daemon, m: Mission, rig: SimRig) -> tuple[float, float]:
-        await d.turn_to(math.radians(20.0))
-        p = d.pose()
+        await d.primitives.turn_to(math.radians(20.0))
+        p = d.primitives.pose()
         # Posts at both corners' arcs: neither lattice heading (0 or 45 deg) is reachable.
         for yaw in (p.yaw_rad - math.radians(12), p.yaw_rad + math.radians(12)):
             cx = p.x_m + 0.5 * math.cos(yaw) - 0.32 * math.sin(yaw)
@@ -120,7 +122,7 @@ def test_a_blocked_turn_back_is_not_taken() -> None:
             cy = p.y_m + 0.5 * math.sin(yaw) - 0.32 * math.cos(yaw)
             _block(d, cx - 0.01, cx + 0.01, cy - 0.01, cy + 0.01)
         await m._snap_to_lattice()
-        return math.degrees(p.yaw_rad), math.degrees(d.pose().yaw_rad)
+        return math.degrees(p.yaw_rad), math.degrees(d.primitives.pose().yaw_rad)
 
     before_deg, after_deg = _scenario(body)
     assert abs(wrap_pi(math.radians(after_deg - before_deg))) < math.radians(1.0)
@@ -128,10 +130,10 @@ def test_a_blocked_turn_back_is_not_taken() -> None:
 
 def test_no_path_from_the_own_cell_plans_from_the_next_one() -> None:
     async def body(d: Daemon, m: Mission, rig: SimRig) -> tuple[bool, bool, float, int]:
-        await d.turn_to(math.radians(45.0))
-        p = d.pose()
-        r, c = d.grid.cell_of(p.x_m, p.y_m)
-        base = d.grid
+        await d.primitives.turn_to(math.radians(45.0))
+        p = d.primitives.pose()
+        r, c = d.core.grid.cell_of(p.x_m, p.y_m)
+        base = d.core.grid
         # A ridge parallel to the rover's diagonal, on its left, placed so that the inflated
         # edge runs between its cell and the cell above: the diagonal move out of its own cell
         # cuts a blocked corner (and there is no room to turn), the cell beside it is clear.
@@ -139,15 +141,15 @@ def test_no_path_from_the_own_cell_plans_from_the_next_one() -> None:
             cells = base.cells.copy()
             for k in range(-12, 14):
                 cells[r + k, c + k - s] = Cell.CONVEX
-            d.grid = replace(base, cells=cells)
-            maps = d._tier1_maps(False)
+            d.core.grid = replace(base, cells=cells)
+            maps = d.core.tier1_maps(False)
             f, t = maps.forward_free, maps.turn_free
             if f[r, c] and not f[r + 1, c] and f[r + 1, c + 1] and f[r, c + 1] and not t[r, c]:
                 break
         else:
             raise AssertionError("no ridge offset gives the blocked-corner case")
-        own = d.replanner.plan(d.grid, Waypoint(p.x_m, p.y_m, p.yaw_rad), (p.x_m + 1.5, p.y_m + 1.5), None)
-        plan = await d.plan((p.x_m + 1.5, p.y_m + 1.5))
+        own = d.core.replanner.plan(d.core.grid, Waypoint(p.x_m, p.y_m, p.yaw_rad), (p.x_m + 1.5, p.y_m + 1.5), None)
+        plan = await d.primitives.plan((p.x_m + 1.5, p.y_m + 1.5))
         start = plan.waypoints[0]
         return own.ok, plan.ok, math.hypot(start.x_m - p.x_m, start.y_m - p.y_m), own.expansions
 
@@ -159,12 +161,12 @@ def test_no_path_from_the_own_cell_plans_from_the_next_one() -> None:
 
 def test_approach_drives_toward_the_goal_when_no_path_reaches_it() -> None:
     async def body(d: Daemon, m: Mission, rig: SimRig) -> tuple[bool, bool, float, int]:
-        await d.turn_to(0.0)
-        p = d.pose()
+        await d.primitives.turn_to(0.0)
+        p = d.primitives.pose()
         _block(d, 3.6, 3.7, 0.0, 3.78)  # across the arena, 2 m ahead
-        blocked = not (await d.plan((5.9, 1.9))).ok
+        blocked = not (await d.primitives.plan((5.9, 1.9))).ok
         moved = await m._approach((5.9, 1.9), (p.x_m, p.y_m, p.yaw_rad), [])
-        after = d.pose()
+        after = d.primitives.pose()
         return blocked, moved, after.x_m - p.x_m, len(rig.collisions)
 
     blocked, moved, dx_m, collisions = _scenario(body)
@@ -178,14 +180,14 @@ async def _estop_when(d: Daemon, state: str, step: Awaitable[Any]) -> tuple[floa
     press the step ended, and whether it ended with the e-stop's fault."""
     pressed: list[float] = []
     entered = asyncio.Event()
-    set_state = d.set_state
+    set_state = d.primitives.set_state
 
     def watch(name: str, detail: str = "") -> None:
         set_state(name, detail)
         if name == state:
             entered.set()
 
-    d.set_state = watch  # type: ignore[method-assign]
+    d.primitives.set_state = watch  # type: ignore[method-assign]
 
     async def press() -> None:
         # The approach state passes at once into the drive it starts: press in what follows.
@@ -210,23 +212,23 @@ async def _estop_when(d: Daemon, state: str, step: Awaitable[Any]) -> tuple[floa
 
 def test_estop_ends_back_up_align_and_approach_at_once() -> None:
     async def back_up(d: Daemon, m: Mission, rig: SimRig) -> tuple[float, bool]:
-        await d.turn_to(0.0)
-        p = d.pose()
-        cells = d.base_grid.cells.copy()
-        r, c = d.base_grid.cell_of(p.x_m + 0.6, p.y_m)
+        await d.primitives.turn_to(0.0)
+        p = d.primitives.pose()
+        cells = d.core.base_grid.cells.copy()
+        r, c = d.core.base_grid.cell_of(p.x_m + 0.6, p.y_m)
         cells[r - 1:r + 1, c - 1:c + 1] = Cell.CONVEX
-        d.grid = replace(d.base_grid, cells=cells)
+        d.core.grid = replace(d.core.base_grid, cells=cells)
         return await _estop_when(d, "back_up", m._back_up([]))
 
     async def align(d: Daemon, m: Mission, rig: SimRig) -> tuple[float, bool]:
-        await d.turn_to(math.radians(12.0))
-        p = d.pose()
+        await d.primitives.turn_to(math.radians(12.0))
+        p = d.primitives.pose()
         _block(d, p.x_m - 0.02, p.x_m + 0.02, p.y_m + 0.58, p.y_m + 0.62)
         return await _estop_when(d, "align", m._snap_to_lattice())
 
     async def approach(d: Daemon, m: Mission, rig: SimRig) -> tuple[float, bool]:
-        await d.turn_to(0.0)
-        p = d.pose()
+        await d.primitives.turn_to(0.0)
+        p = d.primitives.pose()
         _block(d, 3.6, 3.7, 0.0, 3.78)
         return await _estop_when(d, "approach", m._approach((5.9, 1.9), (p.x_m, p.y_m, p.yaw_rad), []))
 

@@ -146,10 +146,10 @@ async def test_a_lost_link_pauses_the_mission_when_so_configured(tmp_path: Path)
         # The client went away: nothing authenticated comes any more.
         for _ in range(40):
             await asyncio.sleep(0.1)
-            if daemon.paused:
+            if daemon.board.paused:
                 break
-        assert daemon.paused
-        assert daemon.state_name in ("safe_stop", "zero_gyro", "idle") or daemon.leg is None
+        assert daemon.board.paused
+        assert daemon.state_name in ("safe_stop", "zero_gyro", "idle") or daemon.steps.leg is None
     finally:
         stop.set()
         assert await asyncio.wait_for(task, 30.0) == 0
@@ -177,7 +177,7 @@ async def test_an_authenticated_estop_is_never_refused(tmp_path: Path) -> None:
         ahead = await send(now_us + 25_000_000, p.Command.STATUS)
         assert ahead.outcome == p.Outcome.ACCEPTED
         stop_frame = await send(now_us + 1000, p.Command.ESTOP)
-        assert stop_frame.outcome == p.Outcome.ACCEPTED and daemon.estopped
+        assert stop_frame.outcome == p.Outcome.ACCEPTED and daemon.board.estopped
         assert (await send(now_us + 1000, p.Command.ESTOP)).outcome == p.Outcome.ACCEPTED  # replayed
         assert (await send(now_us - 3_600_000_000, p.Command.ESTOP)).outcome == p.Outcome.ACCEPTED
         assert (await send(now_us + 3_600_000_000, p.Command.ESTOP)).outcome == p.Outcome.ACCEPTED

@@ -14,7 +14,7 @@ from marted.clock import LoopClock, run
 from marted.config import Config, ConfigError
 from marted.errors import DeviceDetached, DeviceError, DeviceTimeout
 from marted.messages import DriveCommand, RangeCode
-from marted.sim.backends import SimDrive, SimGimbal, SimImu, SimLidar
+from marted.sim.backends import SimDrive, SimGimbal, SimImu, SimLidar, factories
 from marted.sim.rig import SimRig, start_pose
 from marted.sim.world import World
 
@@ -28,7 +28,7 @@ def config(**sim: Any) -> Config:
 async def devices(cfg: Config, world: World | None = None) -> hal.Devices:
     clock = LoopClock(asyncio.get_running_loop())
     rig = SimRig.from_config(cfg, clock, world if world is not None else World.flat(cfg))
-    dev = hal.open_devices(cfg, clock, rig)
+    dev = hal.open_devices(cfg, clock, {"sim": factories(rig)})
     for d in (dev.imu, dev.gimbal, dev.lidar, dev.drive):
         await d.start()
     return dev
@@ -46,7 +46,7 @@ def test_open_devices_gives_sim_backends_that_follow_the_protocols() -> None:
         assert isinstance(dev.gimbal, SimGimbal) and isinstance(dev.gimbal, hal.Gimbal)
         assert isinstance(dev.lidar, SimLidar) and isinstance(dev.lidar, hal.Lidar)
         assert isinstance(dev.drive, SimDrive) and isinstance(dev.drive, hal.Drive)
-        assert dev.imu.rig is dev.lidar.rig is dev.rig
+        assert dev.imu.rig is dev.lidar.rig is dev.gimbal.rig is dev.drive.rig
         with pytest.raises(DeviceError, match="before start"):
             await dev.imu.read()
         with pytest.raises(DeviceError, match="before start"):
@@ -113,7 +113,7 @@ def test_lidar_scans_every_25_ms_with_gimbal_angles_at_their_timestamps() -> Non
         dev = await devices(cfg)
         await dev.gimbal.set_target(0.0, math.radians(20.0))  # positive pitch tilts the beam down
         scans = [await dev.lidar.scan() for _ in range(20)]
-        truth = dev.rig.truth()
+        truth = dev.imu.rig.truth()
         await stop(dev)
         return scans, truth
 
@@ -142,15 +142,15 @@ def test_drive_moves_the_rover_and_the_deadman_stops_it() -> None:
 
     async def main() -> tuple[Any, Any, Any, Any]:
         dev = await devices(cfg)
-        clock = dev.rig.clock
+        clock = dev.imu.rig.clock
         for _ in range(40):  # 2 s at 0.3 m/s, commands every 50 ms
             await dev.drive.send(DriveCommand(clock.now_s(), 0.3, 0.3))
             await asyncio.sleep(0.05)
         moving = dev.drive.odometry()
         await asyncio.sleep(0.2)
-        still_moving = dev.rig.truth()
+        still_moving = dev.imu.rig.truth()
         await asyncio.sleep(0.3)
-        stopped = dev.rig.truth()
+        stopped = dev.imu.rig.truth()
         odo = dev.drive.odometry()
         await stop(dev)
         return moving, still_moving, stopped, odo
@@ -175,7 +175,7 @@ def test_imu_detach_and_reattach() -> None:
             except DeviceDetached as err:
                 errors.append(str(err))
                 break
-        clock = dev.rig.clock
+        clock = dev.imu.rig.clock
         while True:
             try:
                 after = await dev.imu.read()
@@ -222,11 +222,11 @@ def test_can_silence_freezes_odometry_and_the_deadman_stops_the_wheels() -> None
 
     async def main() -> list[Any]:
         dev = await devices(cfg)
-        clock = dev.rig.clock
+        clock = dev.imu.rig.clock
         log = []
         for _ in range(60):  # 3 s of commands at 20 Hz, some lost in the silence
             await dev.drive.send(DriveCommand(clock.now_s(), 0.2, 0.2))
-            log.append((clock.now_s(), dev.drive.odometry(), dev.rig.truth()))
+            log.append((clock.now_s(), dev.drive.odometry(), dev.imu.rig.truth()))
             await asyncio.sleep(0.05)
         await stop(dev)
         return log
@@ -247,9 +247,9 @@ def test_park_waits_for_the_servos_and_bad_targets_raise() -> None:
         dev = await devices(config())
         await dev.gimbal.set_target(math.radians(20.0), math.radians(-10.0))
         await asyncio.sleep(0.5)
-        t0 = dev.rig.clock.now_s()
+        t0 = dev.imu.rig.clock.now_s()
         await dev.gimbal.park()
-        waited = dev.rig.clock.now_s() - t0
+        waited = dev.imu.rig.clock.now_s() - t0
         with pytest.raises(ValueError, match="finite"):
             await dev.gimbal.set_target(math.nan, 0.0)
         st = dev.gimbal.state()
@@ -266,10 +266,10 @@ def test_zero_gyro_takes_its_time_and_leaves_the_residual() -> None:
 
     async def main() -> tuple[float, Any]:
         dev = await devices(cfg)
-        t0 = dev.rig.clock.now_s()
+        t0 = dev.imu.rig.clock.now_s()
         await dev.imu.zero_gyro()
-        waited = dev.rig.clock.now_s() - t0
-        bias = dev.rig.imu_model.true_bias_dps.copy()
+        waited = dev.imu.rig.clock.now_s() - t0
+        bias = dev.imu.rig.imu_model.true_bias_dps.copy()
         await stop(dev)
         return waited, bias
 
@@ -283,13 +283,13 @@ def test_same_seed_same_run_and_start_pose_rules() -> None:
 
     async def main() -> tuple[Any, Any, Any]:
         dev = await devices(cfg)
-        clock = dev.rig.clock
+        clock = dev.imu.rig.clock
         for _ in range(20):
             await dev.drive.send(DriveCommand(clock.now_s(), 0.3, 0.25))
             await asyncio.sleep(0.05)
         s = await dev.imu.read()
         scan = await dev.lidar.scan()
-        truth = dev.rig.truth()
+        truth = dev.imu.rig.truth()
         await stop(dev)
         return s, scan.ranges_m, truth
 
@@ -317,7 +317,7 @@ def test_gyro_samples_integrate_to_the_true_attitude_on_rough_terrain() -> None:
 
     async def main() -> tuple[list[Any], list[Any]]:
         dev = await devices(cfg, World.generate(cfg, 2))
-        clock = dev.rig.clock
+        clock = dev.imu.rig.clock
         samples, truths = [], []
 
         async def steer() -> None:
@@ -328,7 +328,7 @@ def test_gyro_samples_integrate_to_the_true_attitude_on_rough_terrain() -> None:
         async def read() -> None:
             for _ in range(250):
                 samples.append(await dev.imu.read())
-                truths.append(dev.rig.rover.state)
+                truths.append(dev.imu.rig.rover.state)
 
         await asyncio.gather(steer(), read())
         await stop(dev)
@@ -354,12 +354,12 @@ def test_collisions_are_recorded_by_the_rig() -> None:
 
     async def main() -> list[Any]:
         dev = await devices(cfg)
-        clock = dev.rig.clock
+        clock = dev.imu.rig.clock
         for _ in range(40):
             await dev.drive.send(DriveCommand(clock.now_s(), 0.3, 0.3))
             await asyncio.sleep(0.05)
         await stop(dev)
-        return dev.rig.collisions
+        return dev.imu.rig.collisions
 
     events = run(main(), virtual=True)
     assert [(e.kind, e.detail) for e in events] == [("wall", "wall:far")]

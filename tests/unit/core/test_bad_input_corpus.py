@@ -31,7 +31,7 @@ CASES: list[tuple[str, str]] = [
     ("world --out {tmp}/w --config {bad}/config/huge_arena.toml",
      "arena.length_m: Input should be less than or equal to 20"),
     ("zero-gyro --config {bad}/config/tiny_period.toml",
-     "tasks.attitude_period_ms: Input should be greater than or equal to 1"),
+     "tasks.gimbal_period_ms: Input should be greater than or equal to 1"),
     ("localize --scan x.csv --config {bad}/config/tiny_resolution.toml",
      "perception.grid_resolution_m: Input should be greater than or equal to 0.005"),
     ("replay x.mcap --config {bad}/config/truncated.toml", "not valid TOML"),

@@ -16,7 +16,7 @@ from marted import campaign
 from marted.campaign import MissionResult, MissionSpec, run_campaign, summarize
 from marted.cli import main as cli_main
 from marted.config import load
-from marted.daemon import MissionFault
+from marted.faults import MissionFault
 from marted.study import StudyError, mean_ci, parse_seeds, wilson, write_report
 
 

@@ -20,7 +20,7 @@ def test_every_bad_field_reported_in_one_message(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text(
         "[rover]\nlenght_m = 1.0\nwidth_m = -0.7\n"
-        "[tasks]\nattitude_period_ms = 'fast'\n"
+        "[tasks]\ngimbal_period_ms = 'fast'\n"
         "[backends]\nimu = 'serial'\n"
         "[bogus]\nx = 1\n",
         encoding="utf-8",
@@ -30,7 +30,7 @@ def test_every_bad_field_reported_in_one_message(tmp_path: Path) -> None:
     problems = info.value.problems
     assert "rover.lenght_m: unknown key" in problems
     assert any(p.startswith("rover.width_m: Input should be greater than 0") for p in problems)
-    assert any(p.startswith("tasks.attitude_period_ms: Input should be a valid number") for p in problems)
+    assert any(p.startswith("tasks.gimbal_period_ms: Input should be a valid number") for p in problems)
     assert any(p.startswith("backends.imu: Input should be 'sim' or 'phidget'") for p in problems)
     assert "bogus: unknown key" in problems
     assert len(problems) == 5
@@ -97,7 +97,7 @@ def test_an_override_names_the_keys_it_changed() -> None:
 
 
 @pytest.mark.parametrize(("text", "problem"), [
-    ("[tasks]\nattitude_period_ms = 1e-6\n", "tasks.attitude_period_ms: Input should be greater than or equal to 1"),
+    ("[tasks]\ngimbal_period_ms = 1e-6\n", "tasks.gimbal_period_ms: Input should be greater than or equal to 1"),
     ("[perception]\ngrid_resolution_m = 1e-6\n",
      "perception.grid_resolution_m: Input should be greater than or equal to 0.005"),
     ("[arena]\nlength_m = 1e308\n", "arena.length_m: Input should be less than or equal to 20"),

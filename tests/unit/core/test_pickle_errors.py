@@ -6,7 +6,7 @@ from __future__ import annotations
 import pickle
 
 from marted.config import ConfigError
-from marted.daemon import MissionFault
+from marted.faults import MissionFault
 
 
 def test_mission_fault_round_trips_through_pickle() -> None:

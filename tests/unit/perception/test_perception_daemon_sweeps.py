@@ -4,7 +4,7 @@ A short mission (``marted.simrun.run_mission``, virtual time) flies the daemon o
 the sweep sends each scan's offset to the servos at once (left to the 100 ms gimbal task only
 a quarter of the configured scan lines were reached, 15-20 cm apart far out), on top of the
 rover's tilt on the terrain, the servos' deadband and lag, and the attitude estimate's error. Every sweep
-the daemon assembles is captured by wrapping ``marted.daemon.assemble_sweep`` and run through
+the daemon assembles is captured from its bus (the ``sweep`` topic) and run through
 the shipped detector; a crater reported more than 0.15 m outside every true crater's rim is
 false. World 114 is one where the hidden-crater cues marked false craters in such sweeps
 (2 in its first 4) before they allowed for the scan lines' real spacing.
@@ -15,12 +15,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import pytest
-
-import marted.daemon as daemon_mod
-from marted import clock
+from marted import clock, topics
 from marted.config import load
-from marted.perception import sweep as sweep_mod
+from marted.daemon import Daemon
 from marted.perception.detect import detect_sweep
 from marted.perception.result import arena_region
 from marted.perception.sweep import Sweep
@@ -31,22 +28,18 @@ SIM_TOML = Path(__file__).resolve().parents[3] / "configs" / "sim.toml"
 SEED = 114
 
 
-def test_daemon_mission_sweeps_show_no_false_craters(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_daemon_mission_sweeps_show_no_false_craters() -> None:
     cfg = load(SIM_TOML).with_updates(sim={"seed": SEED}, mission={"duration_s": 60})
     captured: list[Sweep] = []
-    real = sweep_mod.assemble_sweep
 
-    def capture(*args: object, **kwargs: object) -> Sweep:
-        sweep = real(*args, **kwargs)  # type: ignore[arg-type]
-        captured.append(sweep)
-        return sweep
+    async def capture(d: Daemon, rig: object) -> None:
+        d.bus.subscribe(topics.SWEEP, lambda e: captured.append(e.sweep))
 
-    monkeypatch.setattr(daemon_mod, "assemble_sweep", capture)
-    clock.run(run_mission(cfg), virtual=True)
+    clock.run(run_mission(cfg, hook=capture), virtual=True)
     assert len(captured) >= 4
 
     world = World.generate(cfg, SEED)
-    region = arena_region(cfg.arena.length_m, cfg.arena.width_m, 0.15)
+    region = arena_region(cfg.arena.length_m, cfg.arena.width_m, cfg.perception.onboard_wall_margin_m)
     false_craters = false_hidden = true_found = true_rocks = 0
     distinct_lines = []
     for sweep in captured:
