@@ -459,6 +459,23 @@ class MissionConfig(Section):
     # long and try again, at most this many times, before the mission gives up with the reason.
     zeroing_attempts: Annotated[int, Field(ge=1, le=20)] = 4
     zeroing_retry_s: Annotated[float, Field(ge=0, le=60)] = 2.0
+    # Crossing the obstacle area: sweeps this far apart (a sweep covers about 3 m), and a sweep
+    # of its own for a leg heading further than the sector from the last sweep's heading.
+    sweep_spacing_m: Annotated[float, Field(gt=0.1, le=5.0)] = 1.2
+    sweep_sector_deg: Annotated[float, Field(gt=0, le=180)] = 30.0
+    max_fix_attempts: Annotated[int, Field(ge=1, le=20)] = 4
+    # No path: how often one travel may back up to a place to turn and plan again; how far the
+    # rover drives toward the goal for a nearer look and the side step of the candidate points;
+    # how far it may back up, in steps of; reverse legs only within the align angle (no spin).
+    max_no_path_recoveries: Annotated[int, Field(ge=0, le=50)] = 5
+    approach_m: Annotated[float, Field(gt=0, le=5.0)] = 1.0
+    approach_step_m: Annotated[float, Field(gt=0, le=2.0)] = 0.4
+    max_backup_m: Annotated[float, Field(gt=0, le=5.0)] = 1.2
+    backup_step_m: Annotated[float, Field(ge=0.01, le=0.5)] = 0.05
+    backup_align_deg: Annotated[float, Field(gt=0, le=90)] = 10.0
+    # A fault that does not clear in this time ends the mission; so do this many in a row.
+    fault_recovery_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 60.0
+    max_recoveries_in_a_row: Annotated[int, Field(ge=1, le=100)] = 8
 
 
 # ---------------------------------------------------------------------------------------------

@@ -29,6 +29,10 @@ class MissionFault(Exception):
         return (type(self), (self.reasons,))
 
 
+class MissionAborted(Exception):
+    """The mission cannot go on (e-stop, abort, or a fault that never cleared)."""
+
+
 class FaultBoard:
     """Active faults and operator flags; ``on_change(detail)`` hears every set and clear."""
 
