@@ -4,7 +4,7 @@ A :class:`Topic` names a message type; the daemon publishes each message once an
 who listens: the flight recorder, the live view (through the recorder), the operator telemetry
 and the simulator's truth scoring are all subscribers. Delivery is synchronous, in subscription
 order, on the publisher's thread (the event loop): a subscriber must be quick and must not
-block. A subscriber that raises is logged and dropped from nothing else: the daemon goes on.
+block. A subscriber that raises is logged and counted; the others still get the message.
 """
 
 from __future__ import annotations

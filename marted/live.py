@@ -32,7 +32,7 @@ from websockets.typing import Subprotocol
 
 from marted.config import Config
 from marted.errors import MartedError
-from marted.io.recorder import ChannelSchema
+from marted.io.recording_schemas import ChannelSchema
 
 log = structlog.get_logger(__name__)
 

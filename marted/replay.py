@@ -1,29 +1,15 @@
-"""Replay a flight recording through the daemon's pure algorithms and report every difference.
+"""Replay a flight recording through the daemon's own estimator core and report every difference.
 
 The daemon's decisions are deterministic functions of what it recorded, so a replay with the
-same config must reproduce them to rounding; a difference means the code, the config or the
-file changed. Messages are taken in log-time order on a :class:`~marted.clock.ManualClock`
-(virtual time: no waiting), and three kinds of decision are redone:
-
-* **Fixes** (``/fix/lidar``, the localizer's LIDAR pose; thesis 3.2): the ``/scan`` with the fix's
-  timestamp goes back through
-  :meth:`Localizer.fix_scan`. The first fix of a recording is the initial one (start zone):
-  before it the tracker has no pose, so no ``/pose`` precedes it; later fixes get the yaw of the
-  last ``/pose`` as their hint, as the daemon passes ``tracker.yaw_hint_rad()``. The hint only
-  selects among candidates more than a degree apart, so the quaternion round trip of ``/pose``
-  (1e-16 rad) cannot change the answer.
-* **Detections** (``/obstacles``): the default detector also uses the beams that returned
-  nothing, which the ``/cloud`` (float32 points) cannot give, so the sweep is rebuilt the way
-  :meth:`Primitives.sweep` built it: the ``/scan`` messages named by ``/sweep``, placed with the
-  exact body poses and gimbal angles ``/sweep`` holds, through :func:`assemble_sweep` and
-  :func:`detect_sweep`. The rebuilt cloud is checked byte for byte against ``/cloud``, and the
-  grid marked with the replayed detection against ``/grid``.
-* **Plans** (``/plan``): the start pose and goal yaw from the plan's metadata, the goal position
-  from its last waypoint, on the grid in force (the replayed grid when it equals the recorded
-  one, so crater depths keep float64; else the recorded ``/grid``; the arena's own grid before
-  the first sweep), through one :class:`Replanner` in order, as the daemon's. Failed plans are
-  not recorded, so a replanner that failed in between is not reproduced (it can only matter
-  when the failed request equals the next one).
+same config reproduces them to rounding; a difference means the code, the config or the file
+changed. Messages are taken in log-time order on a :class:`~marted.clock.ManualClock`, and each
+decision goes back through :class:`~marted.estimator.Estimator`: **fixes** (``/fix/lidar``, thesis
+3.2) from the ``/scan`` at the fix's time, the first one as the initial (start zone) fix and the
+later ones with the yaw of the last ``/pose`` as hint; **detections** (``/obstacles``, thesis
+4.2) from the sweep rebuilt with the exact scans, body poses and gimbal angles ``/sweep`` holds,
+its cloud checked byte for byte against ``/cloud`` and the merged grid against ``/grid``;
+**plans** (``/plan``, thesis 5) from the start and goal yaw in the plan's metadata on the grid in
+force. Failed plans are not recorded, so a planner that failed in between is not reproduced.
 """
 
 from __future__ import annotations
@@ -42,7 +28,7 @@ from marted.config import Config
 from marted.errors import BadInput, MartedError
 from marted.estimator import Estimator
 from marted.io import foxglove as fx
-from marted.io.recorder import RecordedMessage, Recording, read_recording
+from marted.io.recording import RecordedMessage, Recording, read_recording
 from marted.messages import LidarScan, Obstacle, OccupancyGrid, PointCloud, Waypoint
 from marted.perception.result import PerceptionError
 from marted.perception.sweep import FRONT_STEP, STEP_RAD, BodyPose, assemble_sweep

@@ -60,7 +60,7 @@ def load_run(paths: list[str]) -> Run:
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     from marted.io import foxglove as fx
-    from marted.io.recorder import read_recording
+    from marted.io.recording import read_recording
 
     run = Run()
     for path in paths:

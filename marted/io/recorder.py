@@ -1,55 +1,12 @@
 """Flight recording: everything the daemon reads and decides, as MCAP that Foxglove opens as is.
 
-Channels (topic: schema, encoding). Foxglove's well-known schemas are protobuf
-(:mod:`marted.io.foxglove`); marted's own messages are JSON with a JSON schema, named
-``marted.<Type>`` and holding the dataclass fields with their units:
-
-=================  ======================  =========================================
-``/imu``           marted.ImuSample        json (device units: g, deg/s, device ms)
-``/gimbal``        marted.GimbalState      json
-``/attitude``      marted.Attitude         json (AHRS output)
-``/scan``          foxglove.LaserScan      protobuf (intensities = SCIP range codes)
-``/pose`` ...      foxglove.PoseInFrame    protobuf (body pose; ``/fix`` the body pose a LIDAR fix
-                                           measures, ``/fix/lidar`` that fix's LIDAR pose)
-``/tf``            foxglove.FrameTransform protobuf
-``/cloud``         foxglove.PointCloud     protobuf
-``/grid``          foxglove.Grid           protobuf
-``/plan`` ...      foxglove.SceneUpdate    protobuf (one LINE_STRIP)
-``/obstacles``     foxglove.SceneUpdate    protobuf (one cylinder per obstacle)
-``/sweep``         marted.Sweep            json (the body pose each scan of a sweep was placed with)
-``/drive``         marted.DriveCommand     json
-``/odometry``      marted.WheelOdometry    json
-``/state``         marted.State            json (mission state changes)
-``/log``           foxglove.Log            protobuf
-``/truth``         marted.Truth            json (simulator ground truth only)
-``/truth/lidar``   marted.LidarTruth       json (sim: the LIDAR's true position at each fix's scan)
-=================  ======================  =========================================
-
-Log times are the injected clock's time in nanoseconds (virtual time in the simulator). Every
-field of the JSON schemas carries its unit in its ``description``; angles come in radians and,
-for plotting, in degrees beside them (``roll_deg``...). Foxglove plots them by path, e.g.
-``/attitude.roll_deg``, ``/imu.gyro_dps[2]``, ``/drive.left_m_s`` (``tools/foxglove/marted-layout.json``).
-
-Every file starts with MCAP metadata records: ``marted`` (``version``, ``config_json``: the
-effective configuration, ``seed``, ``backends``) and, for simulated runs, ``world`` (``seed``,
-``world_json``: the generated arena, rocks and craters).
-
-What ``marted replay`` needs to redo a decision exactly is recorded beside it: ``/sweep`` holds
-the exact scan times, gimbal angles and interpolated body poses a sweep was assembled with (the
-AHRS output is recorded only at the flush rate, too sparse to interpolate again), and a plan's
-metadata holds the start pose and goal yaw it was asked for (``start_x_m``, ``start_y_m``,
-``start_yaw_rad``, ``goal_yaw_rad``; ``repr`` of the floats, ``None`` when absent).
-
-Crash safety: messages collect in a small chunk that is written out and flushed to the OS at
-least every ``recording.flush_ms`` (on the next write, or by :meth:`Recorder.tick` /
-:meth:`Recorder.flush_task` when the daemon is idle). After ``kill -9`` the file lacks its
-summary but every complete chunk reads with :func:`read_recording` (the streaming reader), so
-at most the last ``flush_ms`` are lost. Power loss is not covered: the page cache is not
-fsynced except when a file is closed.
-
-Files rotate by size (``rotate_mb``) and age (``rotate_s``) and live in ``recording.dir`` under
-``paths.state_dir``. A write error (disk full, removed directory) never reaches the caller: the
-recorder logs it, counts the dropped messages and tries a new file at most every 5 s.
+Foxglove's well-known schemas (protobuf) where one fits, marted's own JSON schemas with units
+otherwise (:mod:`marted.io.recording_schemas`); the channel list and what each holds is in
+``docs/recording.md``. Every file starts with metadata (version, effective config, seed, world).
+Crash safety: messages collect in a small chunk flushed at least every ``recording.flush_ms``,
+so ``kill -9`` loses at most that and the rest reads back (:mod:`marted.io.recording`). Files
+rotate by size and age; a write error never reaches the caller: it is logged, the dropped
+messages are counted and a new file is tried at most every 5 s.
 """
 
 from __future__ import annotations
@@ -62,21 +19,19 @@ import logging
 import math
 import os
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, Protocol
 
 from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
-from mcap_protobuf.decoder import DecoderFactory
-from mcap_protobuf.schema import build_file_descriptor_set
 
 from marted.clock import Clock
 from marted.config import Config, state_path
-from marted.errors import BadInput, MartedError
 from marted.io import foxglove as fx
+from marted.io.record_log import RecorderLogHandler
+from marted.io.recording_schemas import SCHEMAS, ChannelSchema, RecorderError
 from marted.messages import (
     Attitude,
     DriveCommand,
@@ -99,25 +54,6 @@ _log = logging.getLogger(__name__)
 # Chunks stay small so that a crash loses little and each flush compresses quickly.
 CHUNK_BYTES = 256 * 1024
 RETRY_AFTER_ERROR_S = 5.0
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-
-class RecorderError(MartedError):
-    """The recording cannot start (directory not writable, bad file)."""
-
-
-class RecordingFileError(RecorderError, BadInput):
-    """A recording that cannot be read: missing, not MCAP, or corrupt before its end."""
-
-
-@dataclass(frozen=True, slots=True)
-class ChannelSchema:
-    """How one channel is encoded: the MCAP schema record and the message encoding."""
-
-    name: str
-    encoding: str  # schema encoding: "protobuf" or "jsonschema"
-    data: bytes
-    message_encoding: str  # "protobuf" or "json"
 
 
 class Sink(Protocol):
@@ -134,73 +70,6 @@ class RecorderStats:
     dropped: int
     last_error: str
     sink_errors: int = 0
-
-
-def _protobuf_schema(cls: Any) -> ChannelSchema:
-    return ChannelSchema(cls.DESCRIPTOR.full_name, "protobuf",
-                         build_file_descriptor_set(cls).SerializeToString(), "protobuf")
-
-
-def _json_schema(name: str, fields: dict[str, Any], description: str) -> ChannelSchema:
-    doc = {"title": name, "description": description, "type": "object", "properties": fields}
-    return ChannelSchema(name, "jsonschema", json.dumps(doc, separators=(",", ":")).encode(), "json")
-
-
-_NUM: dict[str, Any] = {"type": ["number", "null"]}
-_VEC3: dict[str, Any] = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
-_STR: dict[str, Any] = {"type": "string"}
-
-
-def _n(description: str) -> dict[str, Any]:
-    """A number field with its unit and meaning (null for NaN), as Foxglove shows it."""
-    return {**_NUM, "description": description}
-
-
-def _v3(description: str) -> dict[str, Any]:
-    return {**_VEC3, "description": description}
-
-
-# Angles are recorded in radians (what the code uses) and, for plotting, in degrees beside them.
-SCHEMAS: dict[str, ChannelSchema] = {
-    **{name: _protobuf_schema(cls) for name, cls in fx.MESSAGE_CLASSES.items()},
-    "marted.ImuSample": _json_schema("marted.ImuSample", {
-        "t_s": _n("s, daemon clock"), "device_t_ms": _n("ms, the IMU's own clock"),
-        "accel_g": _v3("g, body x (forward), y (left), z (up); flat at rest (0, 0, -1)"),
-        "gyro_dps": _v3("deg/s, right-handed about body x, y, z")},
-        "Phidgets 1044 sample in device units; flat at rest accel_g reads (0, 0, -1)"),
-    "marted.GimbalState": _json_schema("marted.GimbalState", {
-        "t_s": _n("s"), "roll_rad": _n("rad, measured servo roll (outer)"),
-        "pitch_rad": _n("rad, measured servo pitch (inner; positive: beam down)"),
-        "target_roll_rad": _n("rad, commanded roll"), "target_pitch_rad": _n("rad, commanded pitch"),
-        "roll_deg": _n("deg, roll_rad in degrees"), "pitch_deg": _n("deg, pitch_rad in degrees"),
-        "target_roll_deg": _n("deg"), "target_pitch_deg": _n("deg")},
-        "LIDAR mount servo angles (roll outer, pitch inner)"),
-    "marted.Attitude": _json_schema("marted.Attitude", {
-        "t_s": _n("s"), "roll_rad": _n("rad, body -> arena"), "pitch_rad": _n("rad"), "yaw_rad": _n("rad"),
-        "roll_deg": _n("deg, roll_rad in degrees"), "pitch_deg": _n("deg"), "yaw_deg": _n("deg"),
-        "gyro_bias_dps": _v3("deg/s, estimated gyro bias about body x, y, z"),
-        "tilt_sigma_rad": _n("rad, 1-sigma tilt uncertainty"), "still": {"type": "boolean"}},
-        "AHRS body -> arena attitude, R = Rz(yaw) Ry(pitch) Rx(roll)"),
-    "marted.DriveCommand": _json_schema("marted.DriveCommand", {
-        "t_s": _n("s"), "left_m_s": _n("m/s, left wheels (forward positive)"),
-        "right_m_s": _n("m/s, right wheels")}, "skid-steer wheel speed command"),
-    "marted.WheelOdometry": _json_schema("marted.WheelOdometry", {
-        "t_s": _n("s"), "left_m": _n("m, cumulative left wheel travel"), "right_m": _n("m, right"),
-        "left_m_s": _n("m/s, measured left wheel speed"), "right_m_s": _n("m/s, measured right wheel speed"),
-        "faults": {"type": "array", "items": _STR}}, "cumulative wheel travel and speeds per side"),
-    "marted.Sweep": _json_schema("marted.Sweep", {
-        "t_s": _NUM, **{k: {"type": "array", "items": _NUM} for k in (
-            "scan_t_s", "gimbal_roll_rad", "gimbal_pitch_rad", "x_m", "y_m", "z_m", "roll_rad", "pitch_rad",
-            "yaw_rad")}},
-        "per scan of one sweep: its time, gimbal angles and the body pose it was placed with"),
-    "marted.State": _json_schema("marted.State", {"t_s": _NUM, "state": _STR, "detail": _STR},
-                                 "mission state change"),
-    "marted.Truth": _json_schema("marted.Truth", {
-        "t_s": _NUM, "x_m": _NUM, "y_m": _NUM, "yaw_rad": _NUM, "roll_rad": _NUM, "pitch_rad": _NUM},
-        "simulator ground truth of the body pose in the arena frame"),
-    "marted.LidarTruth": _json_schema("marted.LidarTruth", {"t_s": _NUM, "x_m": _NUM, "y_m": _NUM},
-                                      "simulator ground truth of the LIDAR's position at a fix's scan time"),
-}
 
 
 def _deg(rad: float) -> float:
@@ -249,7 +118,7 @@ class Recorder:
         self._dropped = 0
         self._sink_errors = 0
         self._last_error = ""
-        self._handler: RecorderLogHandler | None = None
+        self._handler: logging.Handler | None = None
         self._opened = False
         self._seq = 0
         # MCAP metadata records, written at the start of every file (rotated ones too).
@@ -576,153 +445,3 @@ class Recorder:
             self._start_file()
         except OSError as err:
             self._fail(now, err)
-
-
-class RecorderLogHandler(logging.Handler):
-    """A stdlib handler writing each record to the recorder's ``/log`` channel."""
-
-    def __init__(self, recorder: Recorder, clock: Clock) -> None:
-        super().__init__(logging.DEBUG)
-        self._recorder = recorder
-        self._clock = clock
-
-    def emit(self, record: logging.LogRecord) -> None:
-        try:
-            msg = record.msg
-            if isinstance(msg, dict):
-                # structlog's event dict (ProcessorFormatter.wrap_for_formatter).
-                event = str(msg.get("event", ""))
-                extra = " ".join(f"{k}={v}" for k, v in msg.items()
-                                 if k not in ("event", "level", "logger", "timestamp") and not k.startswith("_"))
-                text = f"{event} {extra}".strip()
-            else:
-                text = record.getMessage()
-            self._recorder.log(self._clock.now_s(), record.levelname, record.name, text)
-        except Exception:  # a log line must never take the daemon down
-            self.handleError(record)
-
-
-# ---------------------------------------------------------------------------------------------
-# Reading back
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class RecordedMessage:
-    topic: str
-    schema_name: str
-    log_time_ns: int
-    data: bytes
-
-    def decode(self) -> Any:
-        """The protobuf message or the JSON document."""
-        schema = SCHEMAS.get(self.schema_name)
-        if schema is not None and schema.message_encoding == "json":
-            return json.loads(self.data)
-        return _decoder(self.schema_name)(self.data)
-
-
-_DECODERS: dict[str, Any] = {}
-
-
-def _decoder(schema_name: str) -> Any:
-    dec = _DECODERS.get(schema_name)
-    if dec is None:
-        from mcap.records import Schema
-
-        schema = SCHEMAS.get(schema_name)
-        if schema is None or schema.encoding != "protobuf":
-            raise ValueError(f"no decoder for schema {schema_name!r}")
-        dec = DecoderFactory().decoder_for("protobuf", Schema(id=1, name=schema.name, encoding="protobuf",
-                                                              data=schema.data))
-        _DECODERS[schema_name] = dec
-    return dec
-
-
-@dataclass(frozen=True, slots=True)
-class Recording:
-    messages: tuple[RecordedMessage, ...]
-    complete: bool  # False: the file ends early (crash) and was read up to its last whole chunk
-    error: str = ""
-
-    def topic(self, name: str) -> list[RecordedMessage]:
-        return [m for m in self.messages if m.topic == name]
-
-    @property
-    def topics(self) -> dict[str, str]:
-        return {m.topic: m.schema_name for m in self.messages}
-
-
-@dataclass
-class _Tally:
-    """What a read saw besides the messages, to tell a whole file from a damaged one."""
-
-    messages: int = 0
-    orphans: int = 0  # messages on a channel never declared
-    expected: int | None = None  # the summary's message count (closed files only)
-
-
-def iter_records(stream: BinaryIO, tally: _Tally | None = None) -> Iterator[RecordedMessage]:
-    """Messages of an MCAP stream in file order (chunk CRCs checked); raises at a truncated end."""
-    from mcap.records import Channel, Message, Schema, Statistics
-
-    seen = tally if tally is not None else _Tally()
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
-    for record in StreamReader(stream, validate_crcs=True, record_size_limit=1 << 30).records:
-        if isinstance(record, Schema):
-            schemas[record.id] = record.name
-        elif isinstance(record, Channel):
-            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-        elif isinstance(record, Statistics):
-            seen.expected = record.message_count
-        elif isinstance(record, Message):
-            seen.messages += 1
-            if record.channel_id not in channels:
-                seen.orphans += 1
-                continue
-            topic, schema_name = channels[record.channel_id]
-            yield RecordedMessage(topic, schema_name, record.log_time, bytes(record.data))
-
-
-def read_recording(path: str | Path) -> Recording:
-    """Every readable message of a file, whether it was closed or cut off by a crash.
-
-    A file cut off by a crash (it fails where its bytes end) reads up to its last whole chunk,
-    ``complete`` False. A file damaged before its end (a chunk failing its CRC or not decoding
-    with bytes after it, any failure in a file closed with its trailing magic, fewer messages
-    than its summary counts) raises :class:`RecordingFileError`: what follows the damage would
-    be silently missing.
-    """
-    out: list[RecordedMessage] = []
-    try:
-        if os.path.exists(path) and not os.path.isfile(path):
-            raise RecordingFileError(f"cannot read {path}: not a regular file")
-        f = open(path, "rb")  # noqa: SIM115 - closed below, after the reader is done with it
-    except OSError as err:
-        raise RecordingFileError(f"cannot read {path}: {err.strerror or err}") from err
-    with f:
-        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise RecordingFileError(f"{path} is not an MCAP file")
-        f.seek(0)
-        tally = _Tally()
-        try:
-            for m in iter_records(f, tally):
-                out.append(m)
-        # A file cut off by a crash ends mid-record or mid-chunk (EndOfFile, struct, zstd and lz4
-        # errors share no base class): everything before that point stands.
-        except Exception as err:
-            reason = f"{type(err).__name__}: {' '.join(str(err).split())[:160]}"
-            at, size = f.tell(), os.fstat(f.fileno()).st_size
-            f.seek(max(0, size - len(MCAP_MAGIC)))
-            closed = size >= 2 * len(MCAP_MAGIC) and f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
-            if at < size or closed:
-                raise RecordingFileError(f"{path} is corrupt near byte {at} of {size} "
-                                         f"({len(out)} messages read before it): {reason}") from err
-            return Recording(tuple(out), complete=False, error=reason)
-    # A closed file whose records were damaged into unknown kinds (skipped by MCAP readers) or
-    # whose channels went missing holds fewer messages than its summary counts.
-    if tally.orphans or tally.expected != tally.messages:
-        raise RecordingFileError(f"{path} is corrupt: its summary counts {tally.expected} messages, "
-                                 f"{tally.messages - tally.orphans} could be read")
-    return Recording(tuple(out), complete=True)

@@ -15,7 +15,8 @@ from mcap.writer import Writer
 from marted import clock
 from marted.cli import main
 from marted.config import Config, load
-from marted.io.recorder import SCHEMAS, RecordedMessage, read_recording
+from marted.io.recording import RecordedMessage, read_recording
+from marted.io.recording_schemas import SCHEMAS
 from marted.replay import ReplayError, replay, replay_file
 from marted.simrun import SimOutcome, run_mission
 

@@ -25,7 +25,8 @@ from marted.attitude.zeroing import RoverMoving
 from marted.config import Config, ConfigError, load, parse
 from marted.io.grid import GridFormatError, parse_pgm, read_grid, write_grid
 from marted.io.pcd import CloudFormatError, read_cloud, write_pcd
-from marted.io.recorder import Recording, RecordingFileError, read_recording
+from marted.io.recording import Recording, read_recording
+from marted.io.recording_schemas import RecordingFileError
 from marted.localization.scan_io import ScanFileError, parse_scan_csv
 from marted.messages import Cell, OccupancyGrid
 

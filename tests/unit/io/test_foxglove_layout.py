@@ -7,7 +7,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from marted.io import recorder
+from marted.io import recording_schemas
 
 LAYOUT = Path(__file__).resolve().parents[3] / "tools" / "foxglove" / "marted-layout.json"
 # Topic -> schema name, as the recorder writes them (see marted.io.recorder).
@@ -47,7 +47,7 @@ def test_layout_paths_name_recorded_fields() -> None:
         m = re.fullmatch(r"(/[a-z_/]+)\.([a-z_]+)(\[\d\])?", path)
         assert m, path
         topic, field, index = m.groups()
-        schema = json.loads(recorder.SCHEMAS[TOPICS[topic]].data)
+        schema = json.loads(recording_schemas.SCHEMAS[TOPICS[topic]].data)
         prop = schema["properties"][field]
         assert ("array" in prop["type"]) == (index is not None), path
         if field != "state":

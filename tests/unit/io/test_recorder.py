@@ -27,7 +27,9 @@ from mcap_protobuf.decoder import DecoderFactory
 from marted.clock import ManualClock
 from marted.config import Config
 from marted.io import foxglove as fx
-from marted.io.recorder import Recorder, RecorderError, read_recording
+from marted.io.recorder import Recorder
+from marted.io.recording import read_recording
+from marted.io.recording_schemas import RecorderError
 from marted.messages import (
     Attitude,
     Cell,
