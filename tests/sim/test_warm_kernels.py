@@ -1,9 +1,9 @@
 """Every numba kernel the mission calls is loaded before READY: none compiles after it.
 
 A fresh process (so nothing is loaded yet) runs the daemon's warm-up, then a short simulated
-mission (zeroing, initial fix, sweeps, plans, legs) with a listener on numba's compile events
-installed at READY; every dispatcher that compiles (or loads from its cache) a new signature
-after that is named. A kernel left out of the warm-up makes the first sweep or plan of a mission
+mission (zeroing, initial fix, sweeps, plans, legs); the signatures every numba kernel of marted
+holds are taken at READY and at the end, and every kernel that compiled (or loaded from its
+cache) a new signature after READY is named. A kernel left out of the warm-up makes the first sweep or plan of a mission
 pay seconds of compilation on the rover, with the wheels waiting.
 """
 
@@ -20,26 +20,33 @@ ROOT = Path(__file__).resolve().parents[2]
 
 SCRIPT = r"""
 import json, sys
-from numba.core import event
+from numba.core.dispatcher import Dispatcher
 from marted import clock
 from marted.config import load
 from marted.simrun import run_mission
 
-compiled = []
+def dispatchers():
+    # Every numba kernel of marted's modules, with the signatures it has loaded or compiled.
+    out = {}
+    for name, mod in list(sys.modules.items()):
+        if not name.startswith("marted") or name.startswith("marted.sim"):  # the rover, not its simulator
+            continue
+        for attr, obj in list(vars(mod).items()):
+            if isinstance(obj, Dispatcher):
+                out[f"{obj.py_func.__module__}.{obj.py_func.__qualname__}"] = {str(k) for k in obj.overloads}
+    return out
 
-class Listener(event.Listener):
-    def on_start(self, ev):
-        compiled.append(str(getattr(ev.data.get("dispatcher"), "py_func", ev.data.get("dispatcher"))))
-    def on_end(self, ev):
-        pass
+at_ready = {}
 
-async def at_ready(daemon, rig):
-    event.register("numba:compile", Listener())
+async def snapshot(daemon, rig):
+    at_ready.update(dispatchers())
 
 cfg = load(sys.argv[1]).with_updates(sim={"seed": 3}, mission={"duration_s": 150})
-out = clock.run(run_mission(cfg, hook=at_ready), virtual=True)
-print(json.dumps({"compiled": compiled, "sweeps": out.summary["sweeps"], "plans": out.summary["plans"],
-                  "fixes": out.summary["fixes"]}))
+out = clock.run(run_mission(cfg, hook=snapshot), virtual=True)
+after = dispatchers()
+late = sorted(f"{k}{sorted(v - at_ready.get(k, set()))}" for k, v in after.items() if v - at_ready.get(k, set()))
+print(json.dumps({"late": late, "kernels": len(after), "sweeps": out.summary["sweeps"],
+                  "plans": out.summary["plans"], "fixes": out.summary["fixes"]}))
 """
 
 
@@ -51,4 +58,5 @@ def test_no_kernel_compiles_after_ready() -> None:
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     # The mission really exercised the kernels: fixes, sweeps and plans after READY.
     assert report["fixes"] >= 3 and report["sweeps"] >= 2 and report["plans"] >= 2, report
-    assert report["compiled"] == [], f"kernels compiled after READY: {sorted(set(report['compiled']))}"
+    assert report["kernels"] >= 20, report  # the snapshot sees the kernels at all
+    assert report["late"] == [], f"kernels loaded or compiled after READY: {report['late']}"
