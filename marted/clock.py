@@ -243,7 +243,7 @@ class _StallWatchdog:
         poll_s = min(1.0, self.stall_wall_s / 4.0)
         while not self._stop.wait(poll_s):
             now_s = loop.time()
-            if now_s != last_s or loop.held:  # a computation holding time is not a stall
+            if now_s != last_s:
                 last_s, since = now_s, time.monotonic()
                 continue
             if time.monotonic() - since < self.stall_wall_s:

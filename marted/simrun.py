@@ -23,7 +23,7 @@ import structlog
 
 from marted import topics
 from marted.bus import Bus
-from marted.clock import LoopClock, hold_time
+from marted.clock import LoopClock
 from marted.config import Config
 from marted.daemon import Daemon
 from marted.hal import open_devices
@@ -129,8 +129,7 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
     daemon = Daemon(config, devices, clock, bus=bus)
     scores = _TruthScores(rig, recorder)
     bus.subscribe(topics.FIX, scores.on_fix)
-    with hold_time(loop):  # compiling kernels (a cold cache on a busy machine) is not a stall
-        daemon.warm_up()
+    daemon.warm_up()
     driven: list[tuple[float, float]] = []
     tilts: list[float] = []
     await daemon.start()

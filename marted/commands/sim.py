@@ -51,7 +51,12 @@ def _mission(config: Config, run_dir: Path, through_emulators: bool, realtime: b
              formats: tuple[str, ...] = ("png",)) -> dict[str, Any]:
     """One mission with its outputs written; the summary (a process-pool job of a campaign)."""
     from marted import clock
+    from marted.estimator import Estimator
     from marted.simrun import run_mission, write_outputs
+
+    # Kernels first, outside the watched virtual time: compiling on a cold cache of a busy
+    # machine takes longer than the stall limit (the daemon's own warm-up then finds them loaded).
+    Estimator(config).warm_up()
 
     # The CAN driver's reader thread needs a moment of real time to hand frames over.
     grace_s = 0.0005 if through_emulators else 0.0
