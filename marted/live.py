@@ -9,11 +9,7 @@ subprotocols a Foxglove-protocol client may ask for:
 * ``foxglove.websocket.v1`` (Lichtblick, older Foxglove Studio): served here, per the
   ws-protocol spec (serverInfo, advertise, subscribe/unsubscribe, binary message data).
 
-Both run on a thread with its own event loop, so the daemon's loop (virtual time in the
-simulator) only queues a message. Each message the :class:`~marted.io.recorder.Recorder`
-encodes reaches :meth:`LiveServer.message` (``recorder.add_sink(live)``); a channel is
-advertised the first time a message arrives on its topic, with the same schema as in the MCAP
-file. A slow client loses messages past ``BACKLOG_MESSAGES``, never queues them without bound.
+Threads, channel advertising and back-pressure: ``docs/live-view.md``.
 """
 
 from __future__ import annotations

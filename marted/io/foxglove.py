@@ -7,14 +7,7 @@ follow ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
 
 Conventions that a plain Foxglove reader would not guess:
 
-* ``foxglove.LaserScan.intensities`` carries the SCIP 2.0 range code of every step (0 valid,
-  1-5 the sensor's error codes, :class:`~marted.messages.RangeCode`): the UTM-30LX-EW runs
-  without intensities here, and replay needs the codes back. Invalid steps have NaN ranges.
-* ``foxglove.Grid`` has one ``uint8`` field ``class`` (:class:`~marted.messages.Cell`) and,
-  when crater depths are known, a ``float32`` field ``depth_m`` (NaN where unknown).
-* ``foxglove.SceneUpdate`` entity ``obstacles`` has one cylinder per obstacle (z extent = rock
-  height or crater depth) and metadata ``kind.<i>`` / ``points.<i>``; a plan is an entity named
-  after its channel with one ``LINE_STRIP`` and metadata ``yaw_rad.<i>``.
+The conventions a plain Foxglove reader would not guess: ``docs/recording.md``.
 """
 
 from __future__ import annotations

@@ -8,13 +8,7 @@ controllers brake at ``sim.drive.brake_decel_m_s2`` until a new command arrives.
 what the wheel encoders count: cumulative wheel-surface travel per side and the current wheel
 speeds, which differ from the ground truth by the slip (the wheels turn, the rover skids).
 
-The same model backs the simulated drive seam (:class:`marted.sim.backends.SimDrive`) and can
-back a motor-controller emulator on a CAN bus; it takes the time from its caller (an injected
-clock), never from the host.
-
-Fidelity: no motor dynamics beyond the rover body's acceleration limit, no current or torque
-limits, no encoder quantisation (travel is continuous), no per-wheel speed control (the two
-wheels of a side are one), no controller faults other than the deadman.
+The model in full, with what it leaves out: ``docs/simulator.md``.
 """
 
 from __future__ import annotations

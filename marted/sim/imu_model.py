@@ -3,29 +3,7 @@
 The model turns the true motion of the body (attitude, body rates, linear acceleration) into
 what the device reports, in the device's own units and signs (hardware.md section 4):
 
-* **gyro** (deg/s, right-handed about the body axes) = true body rate + bias + white noise
-  (``gyro_noise_dps``, 0.095 deg/s). The bias is drawn at power-on (``gyro_unzeroed_bias_dps``
-  per axis); :meth:`ImuModel.zero_gyro` replaces it by a small residual (``gyro_bias_dps``), as
-  the device's own zeroing does. The bias then random-walks: its change over ``dt`` has sigma
-  ``gyro_bias_walk_dps * sqrt(dt / 1 s)`` (the 0.0042 deg/s drift class of the datasheet). With
-  ``startup_drift`` the thesis' unstable first two minutes after zeroing (section 2.4, figure 2.5)
-  are added: a per-axis drift of random size that changes sign and fades to zero at
-  ``startup_drift_s``.
-* **accelerometer** (g) reports the gravity direction in the body frame: flat and at rest it
-  reads (0, 0, -1). With specific force ``f = a - g_vec`` (``g_vec = (0, 0, -g0)`` in the arena
-  frame) the reading is ``-R^T f / g0 = R^T (g_vec - a) / g0``: at rest ``R^T (0, 0, -1)``; an
-  arena acceleration ``a`` adds ``-R^T a / g0`` (driving forward at +a reads x = -a/g0). White
-  noise ``accel_noise_g`` (280 micro-g) on each axis.
-* **timestamps**: ``device_t_ms`` counts milliseconds since the channel was opened
-  (``device_epoch_s`` on the shared clock), with the device's microsecond resolution.
-
-Readings saturate at the device ranges (+-400 deg/s x/y, +-300 deg/s z, +-2 g).
-
-Fidelity: no scale-factor or cross-axis errors, no misalignment between the IMU and the body
-axes, no lever arm (the IMU sits at the body origin, so no centripetal terms), no temperature
-dependence, no magnetometer, no vibration spectrum beyond white noise, no clock drift between the
-device and the host; the gyro rate is whatever the caller passes (the rig passes the mean rate
-over the sample interval, which is what the device's internal filtering approximates).
+The model in full, with what it leaves out: ``docs/simulator.md``.
 """
 
 from __future__ import annotations

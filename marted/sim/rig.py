@@ -11,13 +11,7 @@ While the IMU streams, the rig produces its samples as physics passes their time
 ``imu.data_interval_ms`` on the grid ``k * interval``) into a queue, so a slow reader gets every
 sample in order. Faults from ``sim.faults`` are time windows on the same clock.
 
-Random streams (rover slip, IMU noise, LIDAR noise, start pose and device clocks) are spawned
-from ``sim.seed`` separately, so using one device more or less does not change another's noise.
-
-Fidelity: an IMU sample uses the body state at the end of the physics step that contains its
-time (exact when the data interval is a multiple of the physics step, as with 16 ms and 4 ms);
-a LIDAR scan is cast from the pose at its timestamp (no motion during the 25 ms sweep); drive
-commands take effect at the next physics step (up to one step of latency).
+The model in full, with what it leaves out: ``docs/simulator.md``.
 """
 
 from __future__ import annotations

@@ -2,38 +2,7 @@
 
 Each physics step (:meth:`RoverBody.step`):
 
-1. The left and right wheel speeds move toward their targets at most ``rover.max_accel_m_s2``
-   (or the given brake deceleration); the encoders integrate the wheel-surface speed.
-2. Skid: each side loses a fraction of its speed to slip (``slip`` per run, drawn between half
-   and one and a half times the nominal value per side, with a small step-to-step jitter), so
-   the ground speeds are ``v_side * (1 - s_side)`` and the odometry over-reads the travel.
-3. Skid-steer kinematics (differential drive about the body z axis): ``v = (v_r + v_l) / 2``,
-   ``omega = (v_r - v_l) / track``; the pose moves along the exact arc of constant ``v`` and
-   ``omega`` over the step (mid-step speeds), so straight lines, turns in place and arcs are
-   closed-form. On a slope the body moves along its x axis, so the horizontal speed is
-   ``v cos(pitch)`` and the heading rate ``omega / (cos(pitch) cos(roll))``.
-4. The body rests on its four wheel contact points (``wheelbase_m`` x ``track_m``): their
-   terrain heights give ``z`` (the mean: the body origin is midway between the wheels), pitch
-   from the front/rear difference ``sin(pitch) = -(h_front - h_rear) / wheelbase`` and roll from
-   the left/right difference ``sin(roll) = (h_left - h_right) / (track cos(pitch))``, with
-   ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (frames in :mod:`marted.messages`). On a plane this is
-   exact.
-5. Collisions, reported once when contact begins: the body footprint (``length_m`` x
-   ``width_m``) crossing a wall or any other solid box of the world (kind ``"wall"``), a rock
-   taller than ``wheel_clearance_m`` under the belly (between the wheel lines, ``"rock"``), a
-   wheel deeper in a crater than the clearance (``"crater"``). Walls and rocks stop the motion
-   that would push further into them (the wheels keep turning, the odometry keeps counting);
-   backing away is free. A crater does not stop the body.
-
-Body rates are the exact rotation between consecutive steps (matrix logarithm over dt), so
-integrating them reproduces the attitude; the linear acceleration is the second difference of
-the body origin, low-passed (``accel_filter_s``) because a rigid body on a bilinear heightmap
-would otherwise see an impulse at every cell edge.
-
-Fidelity: a rigid chassis on four point contacts (no suspension, no wheel radius, no sinkage or
-soil mechanics); slip is a speed loss, not a force model (no lateral sliding on slopes, no
-dependence on load or turn rate beyond the random jitter); a collision stops the body at once
-(no bounce, no damage, no climbing over); the rover never tips over.
+The model in full, with what it leaves out: ``docs/simulator.md``.
 """
 
 from __future__ import annotations

@@ -7,20 +7,7 @@ body see exactly the same surface. Solid things (walls with their thickness and 
 collection bin, unmapped pillars) are axis-aligned boxes, built from the same
 :class:`~marted.config.ArenaConfig` numbers as the a priori :class:`~marted.arena.ArenaMap`.
 
-The floor is undulated by a sum of random sinusoids (a few cm over about a metre). A rock is a
-rounded bump ``z = h (1 - (r/R)^n)^(1/n)`` (``n = 2``: a half ellipsoid); a crater a paraboloid
-bowl ``z = -d (1 - (r/R)^2)`` with an optional low Gaussian rim just outside its edge. Both are
-added to the undulated floor, so a rock's height and a crater's depth are measured from the
-local ground under their centre.
-
-Fidelity: the floor is a single-valued height field (no overhangs, no loose regolith, no
-deformation under the wheels, no dug holes in the mining zone); rocks are smooth rotationally
-symmetric bumps, not irregular stones; the walls are perfect boxes (no panels, seams or lean);
-the bin is a solid box (its open top is not modelled); outside the arena the floor is the plane
-z = 0. Surfaces have no reflectivity (every surface returns the beam). Obstacles are placed at
-random like the arena crew's, but a draw that leaves no lane ``sim.terrain.min_passage_m`` wide
-across the obstacle zone is drawn again (a field no rover of this size can cross says nothing
-about the software); ``min_passage_m = 0`` keeps every draw.
+The model in full, with what it leaves out: ``docs/simulator.md``.
 """
 
 from __future__ import annotations
