@@ -73,7 +73,7 @@ def test_back_up_reverses_to_a_place_to_turn_without_turning() -> None:
         d.core.grid = replace(d.core.base_grid, cells=cells)
         before = rig.truth()
         could_turn = d.primitives.can_turn_at(p.x_m, p.y_m)
-        moved = await m._back_up([])
+        moved = await m.travel.back_up([])
         after = d.primitives.pose()
         truth = rig.truth()
         return (could_turn, moved, d.primitives.can_turn_at(after.x_m, after.y_m), truth.x_m - before.x_m,
@@ -98,7 +98,7 @@ def test_a_small_turn_brings_the_rover_back_onto_the_lattice_where_it_cannot_spi
         _block(d, p.x_m - 0.02, p.x_m + 0.02, p.y_m + 0.58, p.y_m + 0.62)
         could_spin = d.primitives.can_turn_at(p.x_m, p.y_m)
         small_ok = d.primitives.can_rotate(p.x_m, p.y_m, p.yaw_rad, 0.0)
-        await m._snap_to_lattice()
+        await m.travel.snap_to_lattice()
         after = d.primitives.pose()
         return could_spin, small_ok, math.degrees(after.yaw_rad), math.hypot(after.x_m - p.x_m,
                                                                             after.y_m - p.y_m), len(rig.collisions)
@@ -121,7 +121,7 @@ def test_a_blocked_turn_back_is_not_taken() -> None:
             cx = p.x_m + 0.5 * math.cos(yaw) + 0.32 * math.sin(yaw)
             cy = p.y_m + 0.5 * math.sin(yaw) - 0.32 * math.cos(yaw)
             _block(d, cx - 0.01, cx + 0.01, cy - 0.01, cy + 0.01)
-        await m._snap_to_lattice()
+        await m.travel.snap_to_lattice()
         return math.degrees(p.yaw_rad), math.degrees(d.primitives.pose().yaw_rad)
 
     before_deg, after_deg = _scenario(body)
@@ -165,7 +165,7 @@ def test_approach_drives_toward_the_goal_when_no_path_reaches_it() -> None:
         p = d.primitives.pose()
         _block(d, 3.6, 3.7, 0.0, 3.78)  # across the arena, 2 m ahead
         blocked = not (await d.primitives.plan((5.9, 1.9))).ok
-        moved = await m._approach((5.9, 1.9), (p.x_m, p.y_m, p.yaw_rad), [])
+        moved = await m.travel.approach((5.9, 1.9), (p.x_m, p.y_m, p.yaw_rad), [])
         after = d.primitives.pose()
         return blocked, moved, after.x_m - p.x_m, len(rig.collisions)
 
@@ -218,19 +218,19 @@ def test_estop_ends_back_up_align_and_approach_at_once() -> None:
         r, c = d.core.base_grid.cell_of(p.x_m + 0.6, p.y_m)
         cells[r - 1:r + 1, c - 1:c + 1] = Cell.CONVEX
         d.core.grid = replace(d.core.base_grid, cells=cells)
-        return await _estop_when(d, "back_up", m._back_up([]))
+        return await _estop_when(d, "back_up", m.travel.back_up([]))
 
     async def align(d: Daemon, m: Mission, rig: SimRig) -> tuple[float, bool]:
         await d.primitives.turn_to(math.radians(12.0))
         p = d.primitives.pose()
         _block(d, p.x_m - 0.02, p.x_m + 0.02, p.y_m + 0.58, p.y_m + 0.62)
-        return await _estop_when(d, "align", m._snap_to_lattice())
+        return await _estop_when(d, "align", m.travel.snap_to_lattice())
 
     async def approach(d: Daemon, m: Mission, rig: SimRig) -> tuple[float, bool]:
         await d.primitives.turn_to(0.0)
         p = d.primitives.pose()
         _block(d, 3.6, 3.7, 0.0, 3.78)
-        return await _estop_when(d, "approach", m._approach((5.9, 1.9), (p.x_m, p.y_m, p.yaw_rad), []))
+        return await _estop_when(d, "approach", m.travel.approach((5.9, 1.9), (p.x_m, p.y_m, p.yaw_rad), []))
 
     for body, start in ((back_up, (1.1, 1.9)), (align, (1.6, 1.9)), (approach, (1.6, 1.9))):
         ended_s, stopped = _scenario(body, start_xy=start)
