@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     timeout_s = args.timeout_ms / 1000.0
 
     async def main() -> int:
-        async with OperatorClient(host, port, key, max_clock_skew_s=config.operator.max_clock_skew_s) as client:
+        async with OperatorClient(host, port, key) as client:
             if args.action in ("status", "watch"):
                 # STATUS also makes this socket the telemetry destination.
                 ack = await client.send(p.Command.STATUS, retries=args.retries, timeout_s=timeout_s)

@@ -1,11 +1,12 @@
 """The rover side of the operator link: an asyncio UDP endpoint.
 
 Why UDP: every command and every telemetry report is one self-contained, authenticated
-datagram, so there is no connection to set up, lose or keep alive over the arena's radio
-(a TCP link would have to reconnect before an e-stop could get through); a datagram costs 28
-header bytes on the wire against TCP's 40 plus acknowledgements, and the competition deducts
-points for every byte. Reliability comes from the client: it resends a command (with a new
-counter) until the rover's ACK for it arrives.
+datagram, so there is no connection to lose or keep alive over the arena's radio (a TCP link
+would have to reconnect before an e-stop could get through); a datagram costs 28 header bytes
+on the wire against TCP's 40 plus acknowledgements, and the competition deducts points for
+every byte. Reliability comes from the client: it resends a command (with a new counter) until
+the ACK arrives, and answers a CHALLENGE (rover restarted, session unknown) by resending at once
+in the session it opens: one extra round trip.
 
 Commands are handed to the daemon's callback the moment the datagram is read, on the event
 loop thread and without queueing, so an e-stop reaches the callback before anything else runs;
@@ -15,8 +16,9 @@ Telemetry goes to the address of the last authenticated command, every
 ``operator.budget_bytes_per_min`` over a sliding minute; telemetry leaves room for a few acks,
 and what would exceed the budget is not sent (and counted).
 
-Rejected datagrams (unauthenticated, malformed, truncated, garbage, wrong key, replayed, stale)
-are counted by reason and logged at most once a second per reason; they never stop the link.
+Rejected datagrams (unauthenticated, malformed, truncated, garbage, wrong key, unknown session,
+replayed) are counted by reason and logged at most once a second per reason; they never stop
+the link. Sessions live in memory: nothing is stored, no wall clock is read.
 """
 
 from __future__ import annotations
@@ -24,13 +26,9 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import os
 import socket
-import tempfile
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import structlog
 
@@ -56,8 +54,9 @@ class LinkStats:
     bytes_sent: int  # wire bytes (payload + IPv4/UDP headers)
     telemetry_sent: int
     telemetry_skipped: int
-    acks_dropped: int
+    acks_dropped: int  # ACKs and CHALLENGEs the budget had no room for
     operator: tuple[str, int] | None
+    challenges_sent: int = 0
 
 
 class _Budget:
@@ -94,8 +93,7 @@ class OperatorLink(asyncio.DatagramProtocol):
         telemetry: TelemetrySource,
         *,
         key: bytes | None = None,
-        wall_clock: Callable[[], float] = time.time,
-        counter_path: Path | None = None,
+        sessions: p.SessionTable | None = None,
     ) -> None:
         self._cfg = config.operator
         self._config = config
@@ -103,14 +101,14 @@ class OperatorLink(asyncio.DatagramProtocol):
         self._on_command = on_command
         self._telemetry = telemetry
         self._key = key
-        self._wall = wall_clock
-        self._counter_path = counter_path if counter_path is not None else state_path(config, "operator.counter")
-        self._guard = p.ReplayGuard(self._cfg.max_clock_skew_s)
-        self._counters = p.CounterSource()
+        self._sessions = sessions if sessions is not None else p.SessionTable()
         self._budget = _Budget(clock, self._cfg.budget_bytes_per_min)
         self._ack_reserve = ACK_RESERVE_FRAMES * (p.FRAME_BYTES[p.Kind.ACK] + p.WIRE_OVERHEAD_BYTES)
         self._transport: asyncio.DatagramTransport | None = None
+        self._closed: asyncio.Future[None] | None = None
+        # Where telemetry goes: the address and session of the last accepted command.
         self._operator: tuple[str, int] | None = None
+        self._operator_session: p.Session | None = None
         self._accepted = 0
         self._rejected: collections.Counter[str] = collections.Counter()
         self._last_reject_log_s: dict[str, float] = {}
@@ -118,16 +116,16 @@ class OperatorLink(asyncio.DatagramProtocol):
         self._telemetry_sent = 0
         self._telemetry_skipped = 0
         self._acks_dropped = 0
+        self._challenges_sent = 0
         # When the last authenticated datagram came (shared clock); None before the first.
         self.last_heard_s: float | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
 
     async def start(self) -> None:
-        """Load the key (unless given), restore the replay high-water mark and bind."""
+        """Load the key (unless given) and bind."""
         if self._key is None:
             self._key = p.load_key(state_path(self._config, self._cfg.key_path))
-        self._guard.last = self._load_counter()
         loop = asyncio.get_running_loop()
         try:
             transport, _ = await loop.create_datagram_endpoint(
@@ -143,9 +141,16 @@ class OperatorLink(asyncio.DatagramProtocol):
         log.info("operator link listening", address=self.address)
 
     async def stop(self) -> None:
+        """Close the socket and wait until it is closed (the port can be bound again at once)."""
         if self._transport is not None:
+            self._closed = asyncio.get_running_loop().create_future()
             self._transport.close()
             self._transport = None
+            await self._closed
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self._closed is not None and not self._closed.done():
+            self._closed.set_result(None)
 
     async def __aenter__(self) -> OperatorLink:
         await self.start()
@@ -163,7 +168,7 @@ class OperatorLink(asyncio.DatagramProtocol):
 
     def stats(self) -> LinkStats:
         return LinkStats(self._accepted, dict(self._rejected), self._bytes_sent, self._telemetry_sent,
-                         self._telemetry_skipped, self._acks_dropped, self._operator)
+                         self._telemetry_skipped, self._acks_dropped, self._operator, self._challenges_sent)
 
     async def run_telemetry(self) -> None:
         """Send one telemetry frame every period until cancelled (a daemon task)."""
@@ -177,13 +182,14 @@ class OperatorLink(asyncio.DatagramProtocol):
     def send_telemetry(self) -> bool:
         """Send the current telemetry to the operator now; False when there is no operator yet
         or the budget has no room (the frame is skipped and counted)."""
-        if self._operator is None or self._transport is None or self._key is None:
+        session = self._operator_session
+        if self._operator is None or session is None or self._transport is None or self._key is None:
             return False
         current = self._current_telemetry()
         if current is None:
             self._telemetry_skipped += 1
             return False
-        frame = p.encode_telemetry(self._key, self._counters.next(self._wall()), current)
+        frame = p.encode_telemetry(self._key, session.id, session.next_tx(), current)
         if not self._send(frame, self._operator, reserve=self._ack_reserve):
             self._telemetry_skipped += 1
             return False
@@ -203,22 +209,29 @@ class OperatorLink(asyncio.DatagramProtocol):
         assert self._key is not None
         try:
             frame = p.decode(self._key, data)
+            if frame.kind is p.Kind.HELLO:
+                self._challenge(addr, (0, frame.nonce), p.Reason.HELLO)
+                return
             if frame.kind is not p.Kind.COMMAND or frame.command is None:
                 raise p.FrameRejected("garbage", f"{frame.kind.name.lower()} frame sent to the rover")
+            session = self._sessions.get(frame.session)
+            if session is None:
+                self._challenge(addr, (frame.session, frame.counter), p.Reason.UNKNOWN_SESSION)
+                raise p.FrameRejected("unknown_session", f"session {frame.session:08x} not opened since start")
             estop = frame.command is p.Command.ESTOP
-            if not estop:
-                self._guard.check(frame.counter, self._wall())
+            # An authenticated e-stop in a session this rover opened is never refused, whatever
+            # its counter: a replayed one can only stop the rover again.
+            if frame.counter <= session.last_rx and not estop:
+                self._challenge(addr, (frame.session, frame.counter), p.Reason.REPLAYED)
+                raise p.FrameRejected("replayed", f"counter {frame.counter} not above {session.last_rx}")
         except p.FrameRejected as err:
             self._reject(err, addr)
             return
-        # An authenticated e-stop is never refused, whatever its counter says of the clocks or
-        # of frames seen before: a replayed one can only stop the rover again. It leaves the
-        # guard as it was, so a counter far ahead cannot lock the operator out either.
-        if not estop:
-            self._guard.accept(frame.counter)
+        self._sessions.accept(session, frame.counter)
         self.last_heard_s = self._clock.now_s()
         self._accepted += 1
         self._operator = (addr[0], addr[1])
+        self._operator_session = session
         command = frame.command
         if command is p.Command.STATUS:
             outcome = p.Outcome.ACCEPTED
@@ -232,13 +245,21 @@ class OperatorLink(asyncio.DatagramProtocol):
         log.info("operator command", command=command.name.lower(), outcome=outcome.name.lower(), peer=addr[0])
         current = self._current_telemetry()
         state = current.state if current is not None else "other"
-        ack = p.encode_ack(self._key, self._counters.next(self._wall()), frame.counter, outcome, state)
+        ack = p.encode_ack(self._key, session.id, session.next_tx(), frame.counter, outcome, state)
         if not self._send(ack, addr):
             self._acks_dropped += 1
         if command is p.Command.STATUS:
             self.send_telemetry()
-        if not estop:
-            self._save_counter(frame.counter)
+
+    def _challenge(self, addr: tuple[str, int], request: p.RequestKey, reason: p.Reason) -> None:
+        """Answer an authenticated HELLO, or a command the rover cannot take, with a session."""
+        assert self._key is not None
+        session = self._sessions.offer(request)
+        frame = p.encode_challenge(self._key, session.id, session.next_tx(), request[0], request[1], reason)
+        if self._send(frame, addr):
+            self._challenges_sent += 1
+        else:
+            self._acks_dropped += 1
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable from an operator that went away: telemetry simply goes nowhere.
@@ -260,29 +281,3 @@ class OperatorLink(asyncio.DatagramProtocol):
             self._last_reject_log_s[err.reason] = now
             log.warning("operator datagram rejected", reason=err.reason, detail=str(err), peer=addr[0],
                         count=self._rejected[err.reason])
-
-    # -- replay high-water mark across restarts ----------------------------------------------
-
-    def _load_counter(self) -> int:
-        try:
-            return int(self._counter_path.read_text(encoding="ascii").strip() or "0")
-        except FileNotFoundError:
-            return 0
-        except (OSError, ValueError) as err:
-            log.warning("operator counter file unreadable; relying on the clock-skew window",
-                        path=str(self._counter_path), error=str(err))
-            return 0
-
-    def _save_counter(self, counter: int) -> None:
-        tmp: str | None = None
-        try:
-            self._counter_path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=self._counter_path.parent, prefix=".operator.counter.")
-            with os.fdopen(fd, "w", encoding="ascii") as f:
-                f.write(f"{counter}\n")
-            os.replace(tmp, self._counter_path)
-        except OSError as err:
-            if tmp is not None:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp)
-            log.warning("operator counter not saved", path=str(self._counter_path), error=str(err))

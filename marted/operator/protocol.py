@@ -1,57 +1,61 @@
-"""The operator link's wire format: pure framing, HMAC-SHA256 authentication, replay protection.
+"""The operator link's wire format: framing, HMAC-SHA256 authentication, sessions, replay checks.
 
-Every frame, in either direction, is one UDP datagram (big-endian)::
+Every frame is one UDP datagram (big-endian)::
 
-    magic "MT" | version u8 | kind u8 | counter u64 | body (fixed size per kind) | tag 16 B
+    magic "MT" | version u8 = 2 | kind u8 | session u32 | counter u32 | body | tag 16 B
 
-* ``counter`` is the sender's wall-clock time in microseconds since the Unix epoch, strictly
-  increasing per sender (a sender that would repeat or go back uses ``last + 1``). The receiver
-  keeps the highest counter it accepted and refuses anything not above it (a replay), and
-  refuses counters further than ``max_clock_skew_s`` from its own wall clock (a replay captured
-  before a restart, when the high-water mark may be lost).
-* ``tag`` is HMAC-SHA256 over everything before it, truncated to 128 bits (RFC 2104 section 5
-  allows truncation to half the output; 16 bytes keeps forgery at 2^-128 per try). The kind
-  byte is covered, so a telemetry frame cannot be replayed as a command.
-* Bodies: COMMAND ``command u8``; ACK ``acked counter u64 | result u8 | state u8``; TELEMETRY
-  ``mission ms u32 | state u8 | flags u8 | x mm i16 | y mm i16 | yaw centidegrees i16 |
-  progress per mille u16 | loads u8`` (15 bytes: a whole telemetry frame is 43 bytes, 71 on
-  the wire with the IPv4 and UDP headers).
-
-Everything that does not parse and authenticate raises :class:`FrameRejected` with a
-``reason`` the link counts and logs; nothing is ever half-accepted.
+* HELLO (client, session 0): ``nonce u64``. CHALLENGE (rover): ``echo session u32 | echo u64 |
+  reason u8`` opens a fresh random session; it echoes the HELLO's nonce, or the session and
+  counter of a command it refused (unknown or ended session, counter not above the last).
+* COMMAND ``command u8``; ACK ``acked counter u32 | result u8 | state u8``; TELEMETRY ``mission
+  ms u32 | state u8 | flags u8 | x, y mm i16 | yaw cdeg i16 | progress per mille u16 | loads u8``.
+* Counters start at 1 in each session and only increase, per sender; sessions live in memory
+  only, so a restarted rover knows none of the frames captured before. No clock is compared.
+* ``tag`` is HMAC-SHA256 over everything before it truncated to 128 bits (RFC 2104 section 5);
+  the kind byte is covered, so no frame can be replayed as another kind. Sizes: HELLO 36,
+  CHALLENGE 41, COMMAND 29, ACK 34, TELEMETRY 43 bytes (+28 for IPv4 and UDP on the wire).
+Anything that does not parse and authenticate raises :class:`FrameRejected` with a ``reason``.
 """
 
 from __future__ import annotations
 
+import collections
 import enum
 import hashlib
 import hmac
 import math
 import os
+import secrets
 import stat
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from marted.errors import BadInput, MartedError
 
 MAGIC = b"MT"
-VERSION = 1
+VERSION = 2
 TAG_BYTES = 16
 KEY_MIN_BYTES = 32
 # IPv4 (20) + UDP (8): what every datagram costs on the wire besides its payload.
 WIRE_OVERHEAD_BYTES = 28
+COUNTER_MAX = 0xFFFF_FFFF  # a sender that reaches it opens a new session
 
-_HEADER = struct.Struct(">2sBBQ")
+_HEADER = struct.Struct(">2sBBII")
 _COMMAND = struct.Struct(">B")
-_ACK = struct.Struct(">QBB")
+_ACK = struct.Struct(">IBB")
 _TELEMETRY = struct.Struct(">IBBhhhHB")
+_HELLO = struct.Struct(">Q")
+_CHALLENGE = struct.Struct(">IQB")
 
 
 class Kind(enum.IntEnum):
     COMMAND = 1
     ACK = 2
     TELEMETRY = 3
+    HELLO = 4
+    CHALLENGE = 5
 
 
 class Command(enum.IntEnum):
@@ -70,6 +74,14 @@ class Outcome(enum.IntEnum):
     REFUSED = 1  # valid and authentic, but not possible in the current state
 
 
+class Reason(enum.IntEnum):
+    """Why the rover sent a CHALLENGE."""
+
+    HELLO = 0  # the answer to a HELLO
+    UNKNOWN_SESSION = 1  # a command in a session this rover did not open since it started
+    REPLAYED = 2  # a command whose counter is not above the session's last
+
+
 # Mission states by wire code (marted.mission names); anything else travels as "other".
 STATES: tuple[str, ...] = (
     "idle", "starting", "zero_gyro", "localize", "face_obstacles", "face_start", "sweep", "plan", "drive",
@@ -85,7 +97,8 @@ FLAG_ESTOPPED = 0x02
 FLAG_PAUSED = 0x04
 FLAG_RECORDING = 0x08
 
-_BODY = {Kind.COMMAND: _COMMAND, Kind.ACK: _ACK, Kind.TELEMETRY: _TELEMETRY}
+_BODY = {Kind.COMMAND: _COMMAND, Kind.ACK: _ACK, Kind.TELEMETRY: _TELEMETRY, Kind.HELLO: _HELLO,
+         Kind.CHALLENGE: _CHALLENGE}
 FRAME_BYTES = {k: _HEADER.size + s.size + TAG_BYTES for k, s in _BODY.items()}
 
 
@@ -135,12 +148,17 @@ class Telemetry:
 @dataclass(frozen=True, slots=True)
 class Frame:
     kind: Kind
+    session: int
     counter: int
     command: Command | None = None
     acked_counter: int = 0
     outcome: Outcome | None = None
     state: str = ""
     telemetry: Telemetry | None = None
+    nonce: int = 0  # HELLO
+    echo_session: int = 0  # CHALLENGE: what it answers
+    echo: int = 0
+    reason: Reason | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -186,38 +204,85 @@ def write_new_key(path: str | Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Counters
+# Sessions
 # ---------------------------------------------------------------------------------------------
 
 
-class CounterSource:
-    """Strictly increasing time-based counters (microseconds of wall time)."""
-
-    def __init__(self, last: int = 0) -> None:
-        self._last = last
-
-    def next(self, wall_s: float) -> int:
-        c = max(int(wall_s * 1e6), self._last + 1)
-        self._last = c
-        return c
+def new_nonce() -> int:
+    """A client's HELLO nonce: 64 random bits, never 0."""
+    return secrets.randbits(64) or 1
 
 
-class ReplayGuard:
-    """Accepts each counter once, in increasing order and near the receiver's wall clock."""
+class Session:
+    """One operator session: the highest counter accepted from the client and the rover's own."""
 
-    def __init__(self, max_skew_s: float, last: int = 0) -> None:
-        self.max_skew_s = max_skew_s
-        self.last = last
+    __slots__ = ("id", "last_rx", "last_tx")
 
-    def check(self, counter: int, wall_s: float) -> None:
-        if counter <= self.last:
-            raise FrameRejected("replayed", f"counter {counter} not above {self.last}")
-        skew_s = counter * 1e-6 - wall_s
-        if abs(skew_s) > self.max_skew_s:
-            raise FrameRejected("stale", f"counter is {skew_s:+.1f} s from this clock (limit {self.max_skew_s:g} s)")
+    def __init__(self, session_id: int) -> None:
+        self.id = session_id
+        self.last_rx = 0
+        self.last_tx = 0
 
-    def accept(self, counter: int) -> None:
-        self.last = counter
+    def next_tx(self) -> int:
+        """The rover's next counter in this session (ACK, TELEMETRY, CHALLENGE)."""
+        self.last_tx = min(self.last_tx + 1, COUNTER_MAX)
+        return self.last_tx
+
+
+RequestKey = tuple[int, int]  # (0, HELLO nonce) or (session, counter) of a refused command
+
+
+class SessionTable:
+    """The sessions this rover opened since it started, held in memory only.
+
+    A CHALLENGE opens a *pending* session; the first command accepted in it makes it *active*.
+    The same request (a resent HELLO, a replayed command) is answered with the same pending
+    session, so replays cannot churn the table; a flood of new HELLOs evicts only the oldest
+    pending sessions, never an active one while pending ones remain.
+    """
+
+    def __init__(self, max_active: int = 8, max_pending: int = 16,
+                 random_u32: Callable[[], int] = lambda: secrets.randbits(32)) -> None:
+        self.max_active = max_active
+        self.max_pending = max_pending
+        self._random_u32 = random_u32
+        self._active: collections.OrderedDict[int, Session] = collections.OrderedDict()
+        self._pending: collections.OrderedDict[int, Session] = collections.OrderedDict()
+        self._offers: collections.OrderedDict[RequestKey, int] = collections.OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._active) + len(self._pending)
+
+    def get(self, session_id: int) -> Session | None:
+        return self._active.get(session_id) or self._pending.get(session_id)
+
+    def offer(self, request: RequestKey) -> Session:
+        """The pending session answering ``request`` (the same one for the same request)."""
+        known = self._offers.get(request)
+        if known is not None and (session := self._pending.get(known)) is not None:
+            return session
+        while True:
+            session_id = self._random_u32() & COUNTER_MAX
+            if session_id != 0 and self.get(session_id) is None:
+                break
+        session = Session(session_id)
+        self._pending[session_id] = session
+        self._offers[request] = session_id
+        while len(self._pending) > self.max_pending:
+            self._pending.popitem(last=False)
+        while len(self._offers) > self.max_pending:
+            self._offers.popitem(last=False)
+        return session
+
+    def accept(self, session: Session, counter: int) -> None:
+        """Record an accepted command: raises the session's high-water mark, makes it active."""
+        session.last_rx = max(session.last_rx, counter)
+        if self._pending.pop(session.id, None) is not None:
+            self._active[session.id] = session
+            while len(self._active) > self.max_active:
+                self._active.popitem(last=False)
+        else:
+            self._active.move_to_end(session.id)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -229,17 +294,27 @@ def _tag(key: bytes, data: bytes) -> bytes:
     return hmac.new(key, data, hashlib.sha256).digest()[:TAG_BYTES]
 
 
-def _seal(key: bytes, kind: Kind, counter: int, body: bytes) -> bytes:
-    head = _HEADER.pack(MAGIC, VERSION, kind, counter) + body
+def _seal(key: bytes, kind: Kind, session: int, counter: int, body: bytes) -> bytes:
+    head = _HEADER.pack(MAGIC, VERSION, kind, session, counter) + body
     return head + _tag(key, head)
 
 
-def encode_command(key: bytes, counter: int, command: Command) -> bytes:
-    return _seal(key, Kind.COMMAND, counter, _COMMAND.pack(command))
+def encode_hello(key: bytes, nonce: int) -> bytes:
+    return _seal(key, Kind.HELLO, 0, 0, _HELLO.pack(nonce))
 
 
-def encode_ack(key: bytes, counter: int, acked_counter: int, outcome: Outcome, state: str) -> bytes:
-    return _seal(key, Kind.ACK, counter, _ACK.pack(acked_counter, outcome, state_code(state)))
+def encode_challenge(key: bytes, session: int, counter: int, echo_session: int, echo: int,
+                     reason: Reason) -> bytes:
+    return _seal(key, Kind.CHALLENGE, session, counter, _CHALLENGE.pack(echo_session, echo, reason))
+
+
+def encode_command(key: bytes, session: int, counter: int, command: Command) -> bytes:
+    return _seal(key, Kind.COMMAND, session, counter, _COMMAND.pack(command))
+
+
+def encode_ack(key: bytes, session: int, counter: int, acked_counter: int, outcome: Outcome,
+               state: str) -> bytes:
+    return _seal(key, Kind.ACK, session, counter, _ACK.pack(acked_counter, outcome, state_code(state)))
 
 
 def _clamp_i16(v: float) -> int:
@@ -248,7 +323,7 @@ def _clamp_i16(v: float) -> int:
     return max(-32768, min(32767, round(v)))
 
 
-def encode_telemetry(key: bytes, counter: int, t: Telemetry) -> bytes:
+def encode_telemetry(key: bytes, session: int, counter: int, t: Telemetry) -> bytes:
     finite_pose = all(math.isfinite(v) for v in (t.x_m, t.y_m, t.yaw_rad))
     flags = ((FLAG_POSE_VALID if t.pose_valid and finite_pose else 0) | (FLAG_ESTOPPED if t.estopped else 0)
              | (FLAG_PAUSED if t.paused else 0) | (FLAG_RECORDING if t.recording else 0))
@@ -260,22 +335,26 @@ def encode_telemetry(key: bytes, counter: int, t: Telemetry) -> bytes:
         _clamp_i16(t.x_m * 1000.0), _clamp_i16(t.y_m * 1000.0), _clamp_i16(yaw_deg * 100.0),
         max(0, min(1000, round(progress * 1000.0))), max(0, min(255, t.loads)),
     )
-    return _seal(key, Kind.TELEMETRY, counter, body)
+    return _seal(key, Kind.TELEMETRY, session, counter, body)
+
+
+def _enum(cls: type[enum.IntEnum], code: int, what: str) -> enum.IntEnum:
+    try:
+        return cls(code)
+    except ValueError:
+        raise FrameRejected("garbage", f"unknown {what} {code}") from None
 
 
 def decode(key: bytes, data: bytes) -> Frame:
     """Parse and authenticate one datagram; raises :class:`FrameRejected` (never anything else)."""
     if len(data) < _HEADER.size + TAG_BYTES:
         raise FrameRejected("truncated", f"{len(data)} bytes")
-    magic, version, kind_code, counter = _HEADER.unpack_from(data)
+    magic, version, kind_code, session, counter = _HEADER.unpack_from(data)
     if magic != MAGIC:
         raise FrameRejected("garbage", "bad magic")
     if version != VERSION:
         raise FrameRejected("version", f"version {version}, expected {VERSION}")
-    try:
-        kind = Kind(kind_code)
-    except ValueError:
-        raise FrameRejected("garbage", f"unknown kind {kind_code}") from None
+    kind = Kind(_enum(Kind, kind_code, "kind"))
     expected = FRAME_BYTES[kind]
     if len(data) != expected:
         raise FrameRejected("truncated" if len(data) < expected else "garbage",
@@ -285,20 +364,24 @@ def decode(key: bytes, data: bytes) -> Frame:
     if not hmac.compare_digest(tag, _tag(key, head)):
         raise FrameRejected("bad_tag", "authentication failed (wrong key or altered frame)")
     body = head[_HEADER.size:]
+    if kind is Kind.HELLO:
+        if session != 0 or counter != 0:
+            raise FrameRejected("garbage", "hello frame with a session or counter")
+        (nonce,) = _HELLO.unpack(body)
+        return Frame(kind, 0, 0, nonce=nonce)
+    if session == 0 or counter == 0:
+        raise FrameRejected("garbage", f"{kind.name.lower()} frame outside a session")
+    if kind is Kind.CHALLENGE:
+        echo_session, echo, reason_code = _CHALLENGE.unpack(body)
+        reason = Reason(_enum(Reason, reason_code, "challenge reason"))
+        return Frame(kind, session, counter, echo_session=echo_session, echo=echo, reason=reason)
     if kind is Kind.COMMAND:
         (code,) = _COMMAND.unpack(body)
-        try:
-            command = Command(code)
-        except ValueError:
-            raise FrameRejected("garbage", f"unknown command {code}") from None
-        return Frame(kind, counter, command=command)
+        return Frame(kind, session, counter, command=Command(_enum(Command, code, "command")))
     if kind is Kind.ACK:
         acked, outcome_code, state = _ACK.unpack(body)
-        try:
-            outcome = Outcome(outcome_code)
-        except ValueError:
-            raise FrameRejected("garbage", f"unknown outcome {outcome_code}") from None
-        return Frame(kind, counter, acked_counter=acked, outcome=outcome, state=state_name(state))
+        outcome = Outcome(_enum(Outcome, outcome_code, "outcome"))
+        return Frame(kind, session, counter, acked_counter=acked, outcome=outcome, state=state_name(state))
     ms, state, flags, x_mm, y_mm, yaw_cdeg, permille, loads = _TELEMETRY.unpack(body)
     tel = Telemetry(
         mission_s=ms / 1000.0, state=state_name(state), x_m=x_mm / 1000.0, y_m=y_mm / 1000.0,
@@ -306,4 +389,4 @@ def decode(key: bytes, data: bytes) -> Frame:
         pose_valid=bool(flags & FLAG_POSE_VALID), estopped=bool(flags & FLAG_ESTOPPED),
         paused=bool(flags & FLAG_PAUSED), recording=bool(flags & FLAG_RECORDING),
     )
-    return Frame(kind, counter, state=tel.state, telemetry=tel)
+    return Frame(kind, session, counter, state=tel.state, telemetry=tel)

@@ -69,6 +69,23 @@ async def _recv(raw: socket.socket, timeout_s: float = 0.5) -> bytes:
     return data
 
 
+async def _hello(raw: socket.socket, addr: tuple[str, int], nonce: int = 0x5EED) -> p.Frame:
+    """Open a session by hand: the rover's CHALLENGE to a HELLO."""
+    raw.sendto(p.encode_hello(KEY, nonce), addr)
+    challenge = p.decode(KEY, await _recv(raw))
+    assert (challenge.kind, challenge.reason, challenge.echo_session, challenge.echo) == (
+        p.Kind.CHALLENGE, p.Reason.HELLO, 0, nonce)
+    return challenge
+
+
+async def _answer(raw: socket.socket, timeout_s: float = 0.5) -> p.Frame:
+    """The next ACK or CHALLENGE (telemetry skipped)."""
+    while True:
+        frame = p.decode(KEY, await _recv(raw, timeout_s))
+        if frame.kind is not p.Kind.TELEMETRY:
+            return frame
+
+
 async def test_commands_with_the_key_are_accepted(tmp_path: Path) -> None:
     rover = Rover()
     link = OperatorLink(_config(tmp_path), LoopClock(asyncio.get_running_loop()), rover.on_command,
@@ -80,6 +97,7 @@ async def test_commands_with_the_key_are_accepted(tmp_path: Path) -> None:
         (p.Outcome.ACCEPTED, "drive"), (p.Outcome.ACCEPTED, "paused"), (p.Outcome.ACCEPTED, "drive"),
         (p.Outcome.REFUSED, "drive"), (p.Outcome.ACCEPTED, "aborted"), (p.Outcome.ACCEPTED, "estop")]
     assert all(a.attempts == 1 for a in acks)
+    assert [a.sessions_opened for a in acks] == [1, 0, 0, 0, 0, 0]  # one HELLO, then the session
     assert [c for c, _ in rover.received] == [p.Command.START, p.Command.PAUSE, p.Command.RESUME,
                                               p.Command.START, p.Command.ABORT, p.Command.ESTOP]
     stats = link.stats()
@@ -94,21 +112,19 @@ async def test_bad_datagrams_are_rejected_and_the_link_survives(tmp_path: Path) 
         addr = link.address
         raw = _raw_socket()
         try:
-            now = time.time()
-            good = p.encode_command(KEY, int(now * 1e6), p.Command.START)
+            session = (await _hello(raw, addr)).session
+            good = p.encode_command(KEY, session, 1, p.Command.START)
             raw.sendto(good, addr)
-            reply = await _recv(raw)
-            assert p.decode(KEY, reply).outcome is p.Outcome.ACCEPTED
+            assert (await _answer(raw)).outcome is p.Outcome.ACCEPTED
             bad = {
                 "unauthenticated": good[:-16] + bytes(16),
-                "wrong key": p.encode_command(WRONG_KEY, int(now * 1e6) + 5, p.Command.ESTOP),
-                "replayed": good,
+                "wrong key": p.encode_command(WRONG_KEY, session, 5, p.Command.ESTOP),
+                "forged session": good[:4] + (session ^ 1).to_bytes(4, "big") + good[8:],
                 "truncated": good[:20],
                 "garbage": os.urandom(29),
                 "empty": b"",
-                "old": p.encode_command(KEY, int((now - 3600) * 1e6), p.Command.ABORT),
-                "future": p.encode_command(KEY, int((now + 3600) * 1e6), p.Command.ABORT),
-                "telemetry as command": p.encode_telemetry(KEY, int(now * 1e6) + 9, rover.telemetry()),
+                "telemetry as command": p.encode_telemetry(KEY, session, 9, rover.telemetry()),
+                "challenge as command": p.encode_challenge(KEY, session, 9, 0, 1, p.Reason.HELLO),
             }
             for data in bad.values():
                 raw.sendto(data, addr)
@@ -125,11 +141,46 @@ async def test_bad_datagrams_are_rejected_and_the_link_survives(tmp_path: Path) 
             with pytest.raises(OperatorTimeout, match=r"no answer from 127.0.0.1:\d+ to estop after 2 tries"):
                 await impostor.send(p.Command.ESTOP, retries=1, timeout_s=0.2)
     rejected = link.stats().rejected
-    assert rejected["bad_tag"] == 4  # unauthenticated, wrong key, and the impostor's two tries
-    assert rejected["replayed"] == 2 and rejected["stale"] == 1  # the captured frame and the old one
+    assert rejected["bad_tag"] == 5  # unauthenticated, wrong key, forged session, the impostor's two HELLOs
     assert rejected["truncated"] == 2  # 20 bytes, empty
-    assert rejected["garbage"] == 2  # random bytes, a telemetry frame sent to the rover
+    assert rejected["garbage"] == 3  # random bytes, telemetry and a challenge sent to the rover
+    assert "replayed" not in rejected and "unknown_session" not in rejected
     assert [c for c, _ in rover.received] == [p.Command.START, p.Command.PAUSE]
+
+
+async def test_replay_within_a_session_is_refused_but_an_estop_never(tmp_path: Path) -> None:
+    rover = Rover()
+    link = OperatorLink(_config(tmp_path), LoopClock(asyncio.get_running_loop()), rover.on_command,
+                        rover.telemetry, key=KEY)
+    async with link:
+        addr = link.address
+        raw = _raw_socket()
+        try:
+            session = (await _hello(raw, addr)).session
+            start = p.encode_command(KEY, session, 5, p.Command.START)
+            raw.sendto(start, addr)
+            assert (await _answer(raw)).outcome is p.Outcome.ACCEPTED
+            for replay in (start, p.encode_command(KEY, session, 4, p.Command.ABORT)):  # equal, lower
+                raw.sendto(replay, addr)
+                refused = await _answer(raw)
+                # A clear answer: a fresh session echoing what was refused.
+                assert (refused.kind, refused.reason, refused.echo_session) == (
+                    p.Kind.CHALLENGE, p.Reason.REPLAYED, session)
+                assert refused.session not in (0, session)
+            assert refused.echo == 4
+            raw.sendto(p.encode_command(KEY, session, 6, p.Command.PAUSE), addr)  # the session goes on
+            assert (await _answer(raw)).outcome is p.Outcome.ACCEPTED
+            # An e-stop with a counter that is not above the last one is still obeyed.
+            estop = p.encode_command(KEY, session, 2, p.Command.ESTOP)
+            for _ in range(2):
+                raw.sendto(estop, addr)
+                ack = await _answer(raw)
+                assert (ack.kind, ack.acked_counter, ack.outcome, ack.state) == (
+                    p.Kind.ACK, 2, p.Outcome.ACCEPTED, "estop")
+        finally:
+            raw.close()
+    assert [c for c, _ in rover.received] == [p.Command.START, p.Command.PAUSE, p.Command.ESTOP, p.Command.ESTOP]
+    assert link.stats().rejected == {"replayed": 2}
 
 
 async def test_estop_reaches_the_callback_immediately_even_behind_a_flood(tmp_path: Path) -> None:
@@ -140,10 +191,11 @@ async def test_estop_reaches_the_callback_immediately_even_behind_a_flood(tmp_pa
     async with link:
         raw = _raw_socket()
         try:
+            session = (await _hello(raw, link.address)).session
             for _ in range(100):
                 raw.sendto(os.urandom(29), link.address)
             sent_at = time.perf_counter()
-            raw.sendto(p.encode_command(KEY, int(time.time() * 1e6), p.Command.ESTOP), link.address)
+            raw.sendto(p.encode_command(KEY, session, 1, p.Command.ESTOP), link.address)
             reply = await _recv(raw)
             answered_at = time.perf_counter()
         finally:
@@ -178,7 +230,11 @@ def _minute_of_telemetry(tmp_path: Path, period_ms: int) -> tuple[int, int, int,
         async with link:
             transport, _ = await loop.create_datagram_endpoint(Operator, remote_addr=link.address)
             try:
-                transport.sendto(p.encode_command(KEY, int(time.time() * 1e6), p.Command.STATUS))
+                transport.sendto(p.encode_hello(KEY, 1))
+                await first.wait()
+                first.clear()
+                session = p.decode(KEY, received[0]).session
+                transport.sendto(p.encode_command(KEY, session, 1, p.Command.STATUS))
                 await first.wait()
                 t0 = loop.time()
                 task = asyncio.create_task(link.run_telemetry())
@@ -202,12 +258,13 @@ def _minute_of_telemetry(tmp_path: Path, period_ms: int) -> tuple[int, int, int,
 def test_telemetry_at_the_default_rate_fits_10_kB_a_minute(tmp_path: Path) -> None:
     default_ms = Config().operator.telemetry_period_ms
     wire, frames, skipped, counted = _minute_of_telemetry(tmp_path, default_ms)
-    # In the half-open minute [t0, t0 + 60 s): the STATUS answer (ack + one telemetry frame) and
-    # one frame per period after it.
+    # In the half-open minute [t0, t0 + 60 s): the session's CHALLENGE, the STATUS answer (ack +
+    # one telemetry frame) and one frame per period after it.
     assert frames == 60_000 // default_ms
     assert skipped == 0
     assert wire == counted <= Config().operator.budget_bytes_per_min
-    assert wire == (p.FRAME_BYTES[p.Kind.ACK] + 28) + frames * (p.FRAME_BYTES[p.Kind.TELEMETRY] + 28)
+    assert wire == (p.FRAME_BYTES[p.Kind.CHALLENGE] + 28 + p.FRAME_BYTES[p.Kind.ACK] + 28
+                    + frames * (p.FRAME_BYTES[p.Kind.TELEMETRY] + 28))
 
 
 def test_a_fast_period_is_held_to_the_budget(tmp_path: Path) -> None:
@@ -216,23 +273,81 @@ def test_a_fast_period_is_held_to_the_budget(tmp_path: Path) -> None:
     assert wire == counted <= 10_000 - 8 * (p.FRAME_BYTES[p.Kind.ACK] + 28)
 
 
-async def test_replay_after_restart_is_refused_and_key_file_rules(tmp_path: Path) -> None:
+async def test_frames_from_before_a_restart_are_refused_and_the_client_reopens_at_once(tmp_path: Path) -> None:
+    """A captured command and a captured e-stop replayed to the restarted rover do nothing; a
+    client whose session the restart ended gets its e-stop through with one extra round trip."""
+    rover = Rover()
+    clock = LoopClock(asyncio.get_running_loop())
+    raw = _raw_socket()
+    try:
+        async with OperatorLink(_config(tmp_path), clock, rover.on_command, rover.telemetry, key=KEY) as link:
+            port = link.address[1]
+            session = (await _hello(raw, link.address)).session
+            captured = [p.encode_command(KEY, session, 1, p.Command.START),
+                        p.encode_command(KEY, session, 2, p.Command.ESTOP)]
+            for frame in captured:
+                raw.sendto(frame, link.address)
+                assert (await _answer(raw)).outcome is p.Outcome.ACCEPTED
+        assert [c for c, _ in rover.received] == [p.Command.START, p.Command.ESTOP]
+        rover = Rover()
+        config = _config(tmp_path, port=port)  # the same rover, started again
+        async with OperatorLink(config, clock, rover.on_command, rover.telemetry, key=KEY) as link2:
+            for frame in captured:
+                raw.sendto(frame, link2.address)
+                refused = await _answer(raw)
+                assert (refused.kind, refused.reason, refused.echo_session) == (
+                    p.Kind.CHALLENGE, p.Reason.UNKNOWN_SESSION, session)
+            await asyncio.sleep(0.05)
+            assert rover.received == [] and rover.state == "idle"
+            assert link2.stats().rejected == {"unknown_session": 2}
+    finally:
+        raw.close()
+
+
+def _median_ms(values_s: list[float]) -> float:
+    return sorted(values_s)[len(values_s) // 2] * 1e3
+
+
+async def test_estop_latency_with_one_rehandshake(tmp_path: Path) -> None:
+    """The e-stop of a client whose session a rover restart ended, against one in a live session:
+    each reaches the callback, the restarted case after CHALLENGE and resend (two round trips)."""
+    clock = LoopClock(asyncio.get_running_loop())
+    live_s: list[float] = []
+    reopened_s: list[float] = []
+    port = 0
+    for _ in range(15):
+        rover = Rover()
+        async with OperatorLink(_config(tmp_path, port=port), clock, rover.on_command, rover.telemetry,
+                                key=KEY) as link:
+            port = link.address[1]
+            async with OperatorClient(*link.address, KEY) as client:
+                assert (await client.send(p.Command.STATUS)).sessions_opened == 1
+                t0 = time.perf_counter()
+                ack = await client.send(p.Command.ESTOP)
+                live_s.append(rover.received[-1][1] - t0)
+                assert (ack.attempts, ack.sessions_opened, ack.state) == (1, 0, "estop")
+                old_session = client.session
+                await link.stop()
+                rover = Rover()
+                async with OperatorLink(_config(tmp_path, port=port), clock, rover.on_command, rover.telemetry,
+                                        key=KEY):
+                    t0 = time.perf_counter()
+                    ack = await client.send(p.Command.ESTOP)
+                    reopened_s.append(rover.received[-1][1] - t0)
+                assert (ack.outcome, ack.attempts, ack.sessions_opened, ack.state) == (
+                    p.Outcome.ACCEPTED, 2, 1, "estop")
+                assert client.session not in (0, old_session)
+                assert [c for c, _ in rover.received] == [p.Command.ESTOP]
+    print(f"e-stop to callback, median of {len(live_s)}: live session {_median_ms(live_s):.2f} ms, "
+          f"after a restart (one re-handshake) {_median_ms(reopened_s):.2f} ms, worst {max(reopened_s) * 1e3:.2f} ms")
+    # Loopback on a shared machine: the bound is the client's first timeout (no try timed out).
+    assert max(reopened_s) < 0.25
+
+
+async def test_key_file_rules_at_start(tmp_path: Path) -> None:
     rover = Rover()
     clock = LoopClock(asyncio.get_running_loop())
     config = _config(tmp_path)
-    captured = p.encode_command(KEY, int(time.time() * 1e6), p.Command.START)
-    raw = _raw_socket()
-    try:
-        async with OperatorLink(config, clock, rover.on_command, rover.telemetry, key=KEY) as link:
-            raw.sendto(captured, link.address)
-            await _recv(raw)
-        async with OperatorLink(config, clock, rover.on_command, rover.telemetry, key=KEY) as link2:
-            raw.sendto(captured, link2.address)
-            await asyncio.sleep(0.1)
-            assert link2.stats().rejected == {"replayed": 1}
-    finally:
-        raw.close()
-    assert (tmp_path / "operator.counter").exists()
     key_path = tmp_path / "operator.key"
     p.write_new_key(key_path)
     os.chmod(key_path, 0o644)
@@ -243,6 +358,7 @@ async def test_replay_after_restart_is_refused_and_key_file_rules(tmp_path: Path
         client = OperatorClient(*link3.address, p.load_key(key_path))
         async with client:
             assert (await client.send(p.Command.STATUS)).outcome is p.Outcome.ACCEPTED
+    assert os.listdir(tmp_path) == ["operator.key"]  # the link keeps no state on disk
 
 
 def _docs(capsys: pytest.CaptureFixture[str]) -> list[dict[str, object]]:
