@@ -7,6 +7,7 @@ import contextlib
 import json
 import os
 import socket
+import sys
 import time
 from pathlib import Path
 
@@ -28,9 +29,11 @@ class Rover:
     def __init__(self) -> None:
         self.state = "idle"
         self.received: list[tuple[p.Command, float]] = []
+        self.states_at: list[str] = []  # the state each command found
 
     def on_command(self, command: p.Command) -> p.Outcome:
         self.received.append((command, time.perf_counter()))
+        self.states_at.append(self.state)
         if command is p.Command.ESTOP:
             self.state = "estop"
         elif self.state == "estop":
@@ -359,6 +362,79 @@ async def test_key_file_rules_at_start(tmp_path: Path) -> None:
         async with client:
             assert (await client.send(p.Command.STATUS)).outcome is p.Outcome.ACCEPTED
     assert os.listdir(tmp_path) == ["operator.key"]  # the link keeps no state on disk
+
+
+# An operator on another machine whose wall clock is ``argv[1]`` seconds off this one's: its
+# time.time() is shifted before marted is imported. It sends the command named on each stdin
+# line with a fresh client (so a fresh session) and prints the ACK.
+SKEWED_OPERATOR = """
+import asyncio, json, os, sys, time
+offset_s = float(sys.argv[1])
+_time, _time_ns = time.time, time.time_ns
+time.time = lambda: _time() + offset_s
+time.time_ns = lambda: _time_ns() + int(offset_s * 1e9)
+from marted.operator import protocol as p
+from marted.operator.client import OperatorClient
+
+async def main():
+    host, port, key = sys.argv[2], int(sys.argv[3]), bytes.fromhex(os.environ["OPERATOR_KEY_HEX"])
+    print(json.dumps({"wall_s": time.time()}), flush=True)
+    for line in sys.stdin:
+        async with OperatorClient(host, port, key) as client:
+            ack = await client.send(p.Command[line.strip().upper()], timeout_s=2.0)
+        print(json.dumps({"outcome": ack.outcome.name.lower(), "state": ack.state, "attempts": ack.attempts,
+                          "sessions_opened": ack.sessions_opened}), flush=True)
+
+asyncio.run(main())
+"""
+
+
+async def _skewed_operator(offset_s: float, address: tuple[str, int], key: bytes) -> asyncio.subprocess.Process:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", SKEWED_OPERATOR, str(offset_s), address[0], str(address[1]),
+        stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
+        env={**os.environ, "OPERATOR_KEY_HEX": key.hex()})
+    assert proc.stdout is not None
+    first = json.loads(await asyncio.wait_for(proc.stdout.readline(), 60.0))
+    assert first["wall_s"] - time.time() == pytest.approx(offset_s, abs=30.0)  # the shift took
+    return proc
+
+
+async def _ask(proc: asyncio.subprocess.Process, command: str) -> dict[str, object]:
+    assert proc.stdin is not None and proc.stdout is not None
+    proc.stdin.write(f"{command}\n".encode())
+    await proc.stdin.drain()
+    line = await asyncio.wait_for(proc.stdout.readline(), 30.0)
+    assert line, "the operator process died"
+    doc: dict[str, object] = json.loads(line)
+    return doc
+
+
+async def test_estop_with_the_operator_clock_an_hour_off_in_every_state(tmp_path: Path) -> None:
+    rover = Rover()
+    link = OperatorLink(_config(tmp_path), LoopClock(asyncio.get_running_loop()), rover.on_command,
+                        rover.telemetry, key=KEY)
+    async with link:
+        operators = [await _skewed_operator(offset_s, link.address, KEY) for offset_s in (3600.0, -3600.0)]
+        try:
+            for proc in operators:
+                rover.state = "idle"
+                assert await _ask(proc, "start") == {"outcome": "accepted", "state": "drive", "attempts": 1,
+                                                     "sessions_opened": 1}
+                for state in p.STATES:
+                    rover.state = state
+                    ack = await _ask(proc, "estop")
+                    assert ack == {"outcome": "accepted", "state": "estop", "attempts": 1, "sessions_opened": 1}, \
+                        (state, ack)
+        finally:
+            for proc in operators:
+                assert proc.stdin is not None
+                proc.stdin.close()
+                assert await asyncio.wait_for(proc.wait(), 30.0) == 0
+    estops = [state for (command, _), state in zip(rover.received, rover.states_at, strict=True)
+              if command is p.Command.ESTOP]
+    assert estops == [*p.STATES, *p.STATES]  # each found the rover in the state it was sent in
+    assert link.stats().rejected == {}
 
 
 def _docs(capsys: pytest.CaptureFixture[str]) -> list[dict[str, object]]:
