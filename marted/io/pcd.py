@@ -13,6 +13,10 @@ Only ``x y z`` are read back (as float64 metres); other fields (intensity, rgb, 
 translation so a file can say where its sensor was. Bad files raise :class:`CloudFormatError`
 naming the file and the problem; nothing is guessed. Files are bounded (``MAX_CLOUD_BYTES``,
 ``MAX_POINTS``) and must be regular files, so a device or a lying header cannot exhaust memory.
+
+LZF blocks are decoded by liblzf (``python-neo-lzf``). The header is parsed here, not by pypcd4:
+it skips unknown or repeated header lines, renames ``_`` fields at random, reads unbounded files
+and does not check POINTS against WIDTH x HEIGHT or the data's length, all errors here.
 """
 
 from __future__ import annotations
@@ -21,8 +25,8 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
+import lzf
 import numpy as np
-from numba import njit
 
 from marted.errors import BadInput
 from marted.messages import FloatArray
@@ -55,45 +59,17 @@ class CloudFile:
     viewpoint_xyz_m: tuple[float, float, float] | None
 
 
-@njit(cache=True, nogil=True)
-def _lzf_decompress(src: np.ndarray, out_len: int) -> np.ndarray:
-    """LZF (liblzf) decompression; returns an empty array on corrupt input."""
-    out = np.zeros(out_len, dtype=np.uint8)
-    ip = 0
-    op = 0
-    n = src.shape[0]
-    while ip < n:
-        ctrl = int(src[ip])
-        ip += 1
-        if ctrl < 32:  # literal run of ctrl + 1 bytes
-            length = ctrl + 1
-            if ip + length > n or op + length > out_len:
-                return np.zeros(0, dtype=np.uint8)
-            for k in range(length):
-                out[op + k] = src[ip + k]
-            ip += length
-            op += length
-        else:  # back reference
-            length = ctrl >> 5
-            ref = op - ((ctrl & 0x1F) << 8) - 1
-            if length == 7:
-                if ip >= n:
-                    return np.zeros(0, dtype=np.uint8)
-                length += int(src[ip])
-                ip += 1
-            if ip >= n:
-                return np.zeros(0, dtype=np.uint8)
-            ref -= int(src[ip])
-            ip += 1
-            length += 2
-            if ref < 0 or op + length > out_len:
-                return np.zeros(0, dtype=np.uint8)
-            for k in range(length):  # byte by byte: the copy may overlap itself
-                out[op + k] = out[ref + k]
-            op += length
-    if op != out_len:
-        return np.zeros(0, dtype=np.uint8)
-    return out
+def _lzf_decompress(path: str, comp: bytes, raw: int) -> bytes:
+    """``raw`` bytes from an LZF block, by liblzf (which checks every reference against its bounds)."""
+    try:
+        data = lzf.decompress(comp, raw)
+    except ValueError as err:
+        raise CloudFormatError(path, f"binary_compressed data is corrupt (LZF: {err})") from err
+    if data is None or len(data) != raw:
+        got = "more" if data is None else str(len(data))
+        raise CloudFormatError(path, f"binary_compressed data is corrupt (LZF gives {got} bytes, "
+                                     f"header says {raw})")
+    return bytes(data)
 
 
 def _parse_header(path: str, blob: bytes) -> tuple[dict[str, list[str]], int]:
@@ -212,16 +188,14 @@ def read_pcd(path: str | Path) -> CloudFile:
         comp, raw = struct.unpack("<II", body[:8])
         if raw != n * row.itemsize or len(body) < 8 + comp or raw > _MAX_LZF_RATIO * comp + 64:
             raise CloudFormatError(p, f"binary_compressed sizes do not match the header ({comp}, {raw})")
-        data = _lzf_decompress(np.frombuffer(body[8:8 + comp], dtype=np.uint8), raw) if raw else np.zeros(0, np.uint8)
-        if data.size != raw:
-            raise CloudFormatError(p, "binary_compressed data is corrupt (LZF)")
+        data = _lzf_decompress(p, body[8:8 + comp], raw) if raw else b""
         cols = {}
         start = 0
         for name, (_, code, c) in zip(names, dtypes, strict=True):
             dt = np.dtype(code)
             width = n * c * dt.itemsize
             if name in ("x", "y", "z"):
-                cols[name] = np.frombuffer(data[start:start + width].tobytes(), dtype=dt).reshape(n, c)[:, 0] \
+                cols[name] = np.frombuffer(data[start:start + width], dtype=dt).reshape(n, c)[:, 0] \
                     .astype(np.float64)
             start += width
     else:

@@ -7,6 +7,7 @@ The corpus is committed; this script documents how each binary case was made and
 from __future__ import annotations
 
 import io
+import struct
 import zlib
 from pathlib import Path
 
@@ -108,6 +109,13 @@ def main() -> None:
     _write("cloud/nan_viewpoint.pcd", head + "WIDTH 1\nHEIGHT 1\nVIEWPOINT nan 0 0 1 0 0 0\nPOINTS 1\n"
                                              "DATA ascii\n1 2 3\n")
     _write("cloud/not_a_cloud.ply", "ply\n")
+    # binary_compressed: 4 points (48 raw bytes) as literal runs, the second cut short; and 8
+    # compressed bytes said to hold 12 MB.
+    compressed = head + "WIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA binary_compressed\n"
+    block = b"\x1f" + bytes(32) + b"\x0f" + bytes(8)
+    _write("cloud/corrupt_lzf.pcd", compressed.format(n=4).encode() + struct.pack("<II", len(block), 48) + block)
+    _write("cloud/lzf_bomb.pcd", compressed.format(n=1_000_000).encode() + struct.pack("<II", 8, 12_000_000)
+           + bytes(8))
     # Grids (YAML + images beside them)
     yaml_head = "resolution: 0.05\norigin: [0.0, 0.0, 0.0]\n"
     classes = "marted_classes: {free: 254, convex: 0, concave: 50, unknown: 205}\n"
