@@ -3,6 +3,11 @@
 Type=notify services send ``READY=1`` once they can do their job, ``WATCHDOG=1`` at least every
 ``WATCHDOG_USEC / 2`` while healthy, ``STATUS=...`` for ``systemctl status``, and ``STOPPING=1``.
 Outside systemd (no ``NOTIFY_SOCKET``) every call is a no-op that returns False.
+
+The protocol is one datagram per message, so it is written here: the pure-Python ``sdnotify``
+(last release 2017) hides every error behind a bare ``except`` and knows nothing of
+``WATCHDOG_USEC``/``WATCHDOG_PID``; ``systemd-python`` and ``cysystemd`` are native bindings to
+libsystemd, a build dependency the rover does not otherwise need.
 """
 
 from __future__ import annotations

@@ -1,44 +1,26 @@
 """Occupancy grids on disk: the ROS map_server format (YAML + PGM) with marted's classes.
 
-A grid is two or three files. ``NAME.yaml``::
+``NAME.yaml`` holds ``image``, ``resolution`` (m per cell), ``origin`` ([x, y, 0]: the arena
+position of cell (0, 0)'s lower-left corner), ``negate``, ``occupied_thresh``, ``free_thresh``,
+``mode`` and marted's ``marted_classes`` ({free: 254, convex: 0, concave: 50, unknown: 205}),
+``marted_depth_image`` (crater depths, only when known) and ``marted_t_s`` (shared clock).
+``NAME.pgm`` is an 8-bit P5 PGM whose first row is the top of the map (largest y), as in ROS;
+with occupancy ``p = (255 - v) / 255`` a plain ROS reader sees free, occupied (convex, concave)
+and unknown. ``NAME_depth.pgm`` is a 16-bit P5 PGM of depths in mm, 0 for none. Plain ROS maps
+(no ``marted_classes``; trinary, scale or raw mode; P2, P5 or, through Pillow, PNG) are read too.
 
-    image: NAME.pgm
-    resolution: 0.05            # metres per cell
-    origin: [x, y, 0.0]         # arena-frame position of the lower-left corner of cell (0, 0); yaw 0
-    negate: 0
-    occupied_thresh: 0.65
-    free_thresh: 0.196
-    mode: trinary
-    marted_classes: {free: 254, convex: 0, concave: 50, unknown: 205}
-    marted_depth_image: NAME_depth.pgm   # only when concave depths are known
-    marted_t_s: 12.5                     # grid timestamp on the shared clock
-
-``NAME.pgm`` is a binary (P5) 8-bit PGM. As in ROS, the first image row is the top of the map,
-the largest y: image row ``i`` holds grid row ``rows - 1 - i``. The pixel values are chosen so
-that a plain ROS reader sees the same map: with occupancy ``p = (255 - v) / 255`` free 254 gives
-p = 0.004 (free), convex 0 and concave 50 give p = 1.0 and 0.80 (occupied), unknown 205 gives
-p = 0.196 (neither: unknown).
-
-``NAME_depth.pgm`` is a 16-bit P5 PGM (big-endian, maxval 65535) of crater depths in
-millimetres, same size and row order; 0 means no depth (NaN in ``OccupancyGrid.depth_m``).
-
-Plain ROS maps (no ``marted_classes``) are read too: ``negate`` 0 or 1, ``mode`` trinary or
-scale (p > occupied_thresh convex, p < free_thresh free, otherwise unknown) or raw (the pixel
-is the occupancy in percent, 255 unknown); ASCII (P2) PGMs and, through Pillow, PNG images.
-Concave cells cannot be told apart in a plain map. Problems raise :class:`GridFormatError`
-naming the file and what is wrong; nothing is written unless the whole grid is valid, and the
-files are replaced atomically.
-
-Reading is strict, as a misread map steers the rover into a crater: unknown YAML keys (a
-misspelt ``marted_classes``), bytes after the PGM data and values above maxval are errors; the
-images must be regular files beside the YAML (a bare file name) of bounded size and cell count.
+Pillow writes the PGMs. They are read here, not by Pillow, which ignores bytes after the data
+(one corrupt header digit shifts the map), clamps values above maxval and rescales any other
+maxval than 255 or 65535 (depths in mm would change): all errors here, as are unknown YAML keys
+and images that are not bounded regular files beside the YAML. Nothing is written unless the
+whole grid is valid; files are replaced atomically. Problems raise :class:`GridFormatError`.
 """
 
 from __future__ import annotations
 
+import io
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +29,7 @@ import numpy.typing as npt
 import yaml
 
 from marted.errors import BadInput
+from marted.io.atomic import write_atomic
 from marted.messages import Cell, OccupancyGrid
 
 CLASS_VALUES: dict[str, int] = {"free": 254, "convex": 0, "concave": 50, "unknown": 205}
@@ -130,11 +113,16 @@ def parse_pgm(data: bytes, path: str = "<pgm>") -> tuple[npt.NDArray[np.uint16],
 
 
 def format_pgm(pixels: npt.NDArray[Any], maxval: int) -> bytes:
-    """A binary P5 PGM of ``pixels`` (row 0 at the top); 16-bit big-endian when maxval > 255."""
-    height, width = pixels.shape
-    header = f"P5\n{width} {height}\n{maxval}\n".encode("ascii")
-    dtype = np.dtype(">u2") if maxval > 255 else np.dtype(np.uint8)
-    return header + np.ascontiguousarray(pixels, dtype=dtype).tobytes()
+    """A binary P5 PGM of ``pixels`` (row 0 at the top) by Pillow: 8-bit for maxval 255, 16-bit
+    big-endian for 65535 (the only two Pillow writes)."""
+    from PIL import Image
+
+    if maxval not in (255, 65535):
+        raise ValueError(f"PGM maxval must be 255 or 65535, got {maxval}")
+    image = Image.fromarray(np.ascontiguousarray(pixels, dtype=np.uint8 if maxval == 255 else np.uint16))
+    out = io.BytesIO()
+    image.save(out, format="PPM")
+    return out.getvalue()
 
 
 def _read_file(path: Path, what: str) -> bytes:
@@ -164,12 +152,10 @@ def _read_image(path: Path) -> npt.NDArray[np.float64]:
         pixels, maxval = parse_pgm(data, str(path))
         values = pixels.astype(np.float64)
         return values if maxval == 255 else np.rint(values * 255.0 / maxval)
-    from io import BytesIO
-
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(BytesIO(data)) as img:
+        with Image.open(io.BytesIO(data)) as img:
             if img.width * img.height > MAX_CELLS:
                 raise GridFormatError(f"{path}: image size {img.width} x {img.height} is above {MAX_CELLS} cells")
             img.load()
@@ -298,17 +284,6 @@ def read_grid(path_yaml: str | os.PathLike[str]) -> OccupancyGrid:
                          cells=np.ascontiguousarray(cells[::-1]), depth_m=depth, t_s=t_s)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_grid(path_yaml: str | os.PathLike[str], grid: OccupancyGrid) -> None:
     """Write ``grid`` as ``path_yaml`` plus ``<stem>.pgm`` (and ``<stem>_depth.pgm``) beside it."""
     path = Path(path_yaml)
@@ -354,10 +329,12 @@ def write_grid(path_yaml: str | os.PathLike[str], grid: OccupancyGrid) -> None:
             depth_bytes = format_pgm(mm[::-1], _MAX_DEPTH_MM)
     image_bytes = format_pgm(lut[cells][::-1], 255)
     text = yaml.safe_dump(meta, sort_keys=False, default_flow_style=None)
+    if not path.parent.is_dir():
+        raise GridFormatError(f"{path}: cannot write grid: no directory {path.parent}")
     try:
-        _atomic_write(path.parent / image_name, image_bytes)
+        write_atomic(path.parent / image_name, image_bytes)
         if depth_bytes is not None:
-            _atomic_write(path.parent / meta["marted_depth_image"], depth_bytes)
-        _atomic_write(path, text.encode("utf-8"))
+            write_atomic(path.parent / meta["marted_depth_image"], depth_bytes)
+        write_atomic(path, text.encode("utf-8"))
     except OSError as err:
         raise GridFormatError(f"{path}: cannot write grid: {err.strerror or err}") from err

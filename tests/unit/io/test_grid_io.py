@@ -127,6 +127,28 @@ def test_bad_pgm(data, message):
         parse_pgm(data, "bad.pgm")
 
 
+def test_pgm_files_are_written_by_pillow_with_exact_bytes():
+    assert format_pgm(np.array([[1, 254], [0, 205]], dtype=np.uint8), 255) == b"P5\n2 2\n255\n\x01\xfe\x00\xcd"
+    # 16-bit big-endian, maxval 65535: depths in millimetres keep their value.
+    depth = np.array([[1, 65535, 300]], dtype=np.uint16)
+    assert format_pgm(depth, 65535) == b"P5\n3 1\n65535\n\x00\x01\xff\xff\x01\x2c"
+    pixels, maxval = parse_pgm(format_pgm(depth, 65535))
+    assert maxval == 65535 and pixels.tolist() == [[1, 65535, 300]]
+    with pytest.raises(ValueError, match="PGM maxval must be 255 or 65535, got 1000"):
+        format_pgm(depth, 1000)
+
+
+@pytest.mark.parametrize("data,message", [
+    # What Pillow's reader would pass silently: a shifted header, values above maxval.
+    (b"P5\n2 1\n255\n\x01\x02\x03\x04", r"2 byte\(s\) after the PGM data \(a corrupt header\? 2 x 1 needs 2\)"),
+    (b"P5\n2 1\n100\n\x01\xc8", "PGM value 200 above maxval 100"),
+    (b"P5\n2 1\n1000\n\x00\x01\x03\xe9", "PGM value 1001 above maxval 1000"),
+])
+def test_what_pillow_would_accept_is_an_error(data, message):
+    with pytest.raises(GridFormatError, match=message):
+        parse_pgm(data, "bad.pgm")
+
+
 def test_marted_map_with_foreign_pixel_values(tmp_path):
     write_grid(tmp_path / "m.yaml", sample_grid())
     raw = bytearray((tmp_path / "m.pgm").read_bytes())
