@@ -646,7 +646,7 @@ class LiveConfig(Section):
 
 
 class OperatorConfig(Section):
-    """The command-center link (:mod:`marted.operator`): UDP, HMAC-SHA256, time-based counters."""
+    """The command-center link (:mod:`marted.operator`): UDP, HMAC-SHA256, sessions opened by a rover challenge."""
 
     enabled: bool = False
     host: str = "0.0.0.0"
@@ -656,9 +656,6 @@ class OperatorConfig(Section):
     # The competition deducts points for bandwidth: every byte the link sends (IP and UDP headers
     # included) counts against this.
     budget_bytes_per_min: Annotated[int, Field(ge=500, le=1_000_000)] = 10000
-    # Commands whose time-based counter is further than this from the rover's wall clock are
-    # refused (a replay recorded before a restart cannot come back).
-    max_clock_skew_s: Annotated[float, Field(gt=0, le=3600)] = 30.0
     # The link counts as lost when no authenticated datagram came for this long after the first
     # (the operator client polls STATUS); what the daemon then does: carry on, pause the
     # mission (RESUME goes on), or stop it for good.

@@ -107,8 +107,8 @@ def _mission_second() -> Callable[[], object]:
 def _telemetry_encode() -> Callable[[], object]:
     key = bytes(32)
     t = op.Telemetry(mission_s=123.4, state="drive", x_m=3.2, y_m=1.9, yaw_rad=0.4, progress=0.5, loads=1)
-    counters = op.CounterSource()
-    return lambda: op.encode_telemetry(key, counters.next(1.8e9), t)
+    session = op.Session(0x5EED)
+    return lambda: op.encode_telemetry(key, session.id, session.next_tx(), t)
 
 
 _default = Config().operator

@@ -156,8 +156,9 @@ async def test_a_lost_link_pauses_the_mission_when_so_configured(tmp_path: Path)
 
 
 async def test_an_authenticated_estop_is_never_refused(tmp_path: Path) -> None:
-    """A command 25 s ahead of the rover's clock is accepted; an e-stop with a correct clock
-    afterwards, a replayed e-stop and one an hour off are all accepted too."""
+    """In its session an e-stop is obeyed whatever its counter (repeated, or below the last one);
+    other commands whose counter is not above the last, and frames of a session this rover never
+    opened, are answered with a CHALLENGE and do nothing."""
     task, stop, daemon, link, key = await _ready_with_link(tmp_path)
     try:
         host, port = link.address
@@ -166,29 +167,26 @@ async def test_an_authenticated_estop_is_never_refused(tmp_path: Path) -> None:
         sock.setblocking(False)
         sock.connect((host, port))
 
-        async def send(counter: int, command: p.Command) -> p.Frame:
-            await loop.sock_sendall(sock, p.encode_command(key, counter, command))
-            while True:  # telemetry may come between: the answer is the ACK of this counter
-                frame = p.decode(key, await asyncio.wait_for(loop.sock_recv(sock, 4096), 2.0))
-                if frame.kind is p.Kind.ACK and frame.acked_counter == counter:
-                    return frame
+        async def send(frame: bytes) -> p.Frame:
+            await loop.sock_sendall(sock, frame)
+            while True:  # telemetry may come between: the answer is an ACK or a CHALLENGE
+                answer = p.decode(key, await asyncio.wait_for(loop.sock_recv(sock, 4096), 2.0))
+                if answer.kind is not p.Kind.TELEMETRY:
+                    return answer
 
-        now_us = int(time.time() * 1e6)
-        ahead = await send(now_us + 25_000_000, p.Command.STATUS)
-        assert ahead.outcome == p.Outcome.ACCEPTED
-        stop_frame = await send(now_us + 1000, p.Command.ESTOP)
+        session = (await send(p.encode_hello(key, 1))).session
+        assert (await send(p.encode_command(key, session, 1000, p.Command.STATUS))).outcome == p.Outcome.ACCEPTED
+        stop_frame = await send(p.encode_command(key, session, 1001, p.Command.ESTOP))
         assert stop_frame.outcome == p.Outcome.ACCEPTED and daemon.board.estopped
-        assert (await send(now_us + 1000, p.Command.ESTOP)).outcome == p.Outcome.ACCEPTED  # replayed
-        assert (await send(now_us - 3_600_000_000, p.Command.ESTOP)).outcome == p.Outcome.ACCEPTED
-        assert (await send(now_us + 3_600_000_000, p.Command.ESTOP)).outcome == p.Outcome.ACCEPTED
-        # Other commands still go through the replay guard.
-        sock.setblocking(False)
-        await loop.sock_sendall(sock, p.encode_command(key, now_us + 2000, p.Command.RESUME))
-        with pytest.raises(TimeoutError):
-            while True:
-                frame = p.decode(key, await asyncio.wait_for(loop.sock_recv(sock, 4096), 0.5))
-                assert frame.kind is not p.Kind.ACK, frame
-        assert link.stats().rejected.get("replayed", 0) >= 1
+        for counter in (1001, 5):  # replayed, below the last
+            again = await send(p.encode_command(key, session, counter, p.Command.ESTOP))
+            assert (again.kind, again.outcome) == (p.Kind.ACK, p.Outcome.ACCEPTED)
+        # Other commands still go through the replay check.
+        refused = await send(p.encode_command(key, session, 1001, p.Command.RESUME))
+        assert (refused.kind, refused.reason) == (p.Kind.CHALLENGE, p.Reason.REPLAYED)
+        other = await send(p.encode_command(key, session ^ 0x5A5A, 1, p.Command.RESUME))
+        assert (other.kind, other.reason) == (p.Kind.CHALLENGE, p.Reason.UNKNOWN_SESSION)
+        assert link.stats().rejected == {"replayed": 1, "unknown_session": 1}
         sock.close()
     finally:
         stop.set()

@@ -58,6 +58,8 @@ CASES: list[tuple[str, str]] = [
     ("localize --scan {bad}/scan/nan_angle.csv", "line 1: the angle must be a finite number"),
     # clouds
     ("detect --cloud {bad}/cloud/empty.npy", "cannot read as .npy: empty"),
+    ("detect --cloud {bad}/cloud/corrupt_lzf.pcd", "binary_compressed data is corrupt (LZF: error in compressed data)"),
+    ("detect --cloud {bad}/cloud/lzf_bomb.pcd", "binary_compressed sizes do not match the header (8, 12000000)"),
     ("detect --cloud {bad}/cloud/complex.npy", "N x 3 array of real numbers (got dtype complex128)"),
     ("detect --cloud {bad}/cloud/truncated.npy", "cannot read as .npy: bad header"),
     ("detect --cloud {bad}/cloud/corrupt_header.npy", "cannot read as .npy: bad header"),
