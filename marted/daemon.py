@@ -35,6 +35,7 @@ from marted.control import FollowCommand, FollowParams, follow_step
 from marted.errors import DeviceError
 from marted.gimbal_history import GimbalHistory
 from marted.hal import Devices
+from marted.io.calibration import write_calibration
 from marted.localization.matching import Fix, Localizer
 from marted.localization.tracker import PoseTracker, body_from_sensor
 from marted.messages import (
@@ -570,7 +571,7 @@ class Daemon:
         self.ahrs_state = ahrs.initial_state(
             self.ahrs_params, cal.gravity_g, cal.gyro_bias_dps, cal.samples, cal.window_s, yaw, last.device_t_ms)
         try:
-            zeroing.write_calibration(state_path(self.config, self.config.attitude.calibration_path), cal)
+            write_calibration(state_path(self.config, self.config.attitude.calibration_path), cal)
         except OSError as err:
             log.warning("calibration_not_saved", error=str(err))
         log.info("gyro_zeroed", roll_deg=round(math.degrees(cal.roll_rad), 3),

@@ -1,25 +1,22 @@
-"""Gyro zeroing and the gravity calibration (thesis section 2.3.1, hardware.md section 4).
+"""Gyro zeroing: the stillness statistics and the gravity calibration (thesis section 2.3.1).
 
-The procedure the CLI (``marted zero-gyro``), the daemon's start-up and its recalibration stops
-share: check that the rover is still, let the device zero its gyros, average the accelerometer
-(and the gyro, the fused filter's initial bias) over the zeroing window, report roll, pitch and
-the gravity vector, and keep the result in a calibration file written atomically.
+Pure: samples in, a :class:`Calibration` or the reason there is none out. The procedure that
+drives the device (pre-check, device zeroing, window, retries) is :mod:`marted.zeroing`; the
+calibration file is :mod:`marted.io.calibration` (hardware.md section 4).
 
 Stillness is judged from the window's statistics: the largest deviation of any sample from the
 window mean, for the gyro (deg/s, vector norm) and the accelerometer (g, vector norm). Noise of
 a still 1044 stays an order of magnitude below the thresholds; a rover that drives, turns or
 is being bumped does not. A steady turn at constant rate would pass the deviation test, so the
-gyro mean must also be small once the device has zeroed.
+gyro mean must also be small once the device has zeroed. Roll and pitch follow from the mean
+gravity vector (eqs. 13-15).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from marted.attitude.ahrs import check_sample, gravity_roll_pitch
@@ -28,9 +25,7 @@ from marted.errors import MartedError
 from marted.messages import ImuSample
 
 if TYPE_CHECKING:
-    from marted.clock import Clock
     from marted.config import AttitudeConfig
-    from marted.hal import Imu
 
 CALIBRATION_VERSION = 1
 # A still accelerometer must read gravity: a mean far from 1 g means a broken or mis-scaled device.
@@ -39,7 +34,7 @@ _GRAVITY_NORM_TOLERANCE_G = 0.05
 # the mean is only checked against this bound; the deviations are checked as in the window.
 _PRECHECK_GYRO_MEAN_DPS = 3.0
 PRECHECK_S = 1.0
-_MIN_SAMPLES = 10
+MIN_SAMPLES = 10
 
 
 class ZeroingError(MartedError):
@@ -47,11 +42,17 @@ class ZeroingError(MartedError):
 
 
 class RoverMoving(ZeroingError):
-    """The rover moved during the stillness check or the zeroing window; ``reason`` says how."""
+    """The rover moved during the stillness check or the zeroing window; ``reason`` says how
+    (the last reason when ``attempts`` tries all failed)."""
 
-    def __init__(self, reason: str) -> None:
+    def __init__(self, reason: str, attempts: int = 1) -> None:
         self.reason = reason
-        super().__init__(f"rover is not still, refusing to zero: {reason}")
+        self.attempts = attempts
+        tried = f" (tried {attempts} times)" if attempts > 1 else ""
+        super().__init__(f"rover is not still, refusing to zero: {reason}{tried}")
+
+    def __reduce__(self) -> tuple[type[RoverMoving], tuple[str, int]]:
+        return type(self), (self.reason, self.attempts)
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,9 +121,9 @@ def window_stats(samples: Sequence[ImuSample]) -> WindowStats:
     """Means and largest deviations over the valid samples (invalid ones are counted, not used)."""
     good = [s for s in samples if not check_sample(s)]
     rejected = len(samples) - len(good)
-    if len(good) < _MIN_SAMPLES:
+    if len(good) < MIN_SAMPLES:
         raise ZeroingError(f"only {len(good)} valid IMU samples in the window ({rejected} rejected); "
-                           f"need at least {_MIN_SAMPLES}")
+                           f"need at least {MIN_SAMPLES}")
     n = float(len(good))
     am = (sum(s.accel_g[0] for s in good) / n, sum(s.accel_g[1] for s in good) / n,
           sum(s.accel_g[2] for s in good) / n)
@@ -175,86 +176,3 @@ def calibrate(samples: Sequence[ImuSample], cfg: AttitudeConfig, t_s: float,
         accel_max_dev_g=stats.accel_max_dev_g, gyro_max_dev_dps=stats.gyro_max_dev_dps,
         device_zeroed=device_zeroed, last_device_t_ms=last_t,
     )
-
-
-def write_calibration(path: str | Path, calibration: Calibration) -> Path:
-    """Write atomically: a temporary file in the same directory, fsync, rename, fsync the directory.
-
-    A crash at any point leaves either the old file or the new one, never half of one.
-    """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    data = (json.dumps(calibration.to_json(), indent=2, sort_keys=True) + "\n").encode("utf-8")
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        try:
-            view = memoryview(data)
-            while view:
-                written = os.write(fd, view)
-                view = view[written:]
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, target)
-    except OSError:
-        tmp.unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(target.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-    return target
-
-
-def read_calibration(path: str | Path) -> Calibration:
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
-        raise ZeroingError(f"cannot read calibration {p}: {err}") from err
-    if not isinstance(doc, dict):
-        raise ZeroingError(f"calibration {p} is not a JSON object")
-    return Calibration.from_json(doc)
-
-
-async def _collect(imu: Imu, window_s: float, since_s: float | None = None) -> list[ImuSample]:
-    """Samples until their device timestamps span ``window_s`` (bounded by a sample count too).
-
-    Samples taken up to ``since_s`` (shared clock) are skipped: a backlog from before the
-    device finished zeroing still carries the old bias.
-    """
-    expected = max(_MIN_SAMPLES, math.ceil(window_s * 1000.0 / imu.data_interval_ms))
-    samples: list[ImuSample] = []
-    first_t: float | None = None
-    skipped = 0
-    while len(samples) < 2 * expected + 10 and skipped < 100 * expected:
-        s = await imu.read()
-        if since_s is not None and s.t_s <= since_s:
-            skipped += 1
-            continue
-        samples.append(s)
-        if not check_sample(s):
-            if first_t is None:
-                first_t = s.device_t_ms
-            elif s.device_t_ms - first_t >= window_s * 1000.0 - 0.5 * imu.data_interval_ms:
-                break
-    return samples
-
-
-async def zero_gyro(imu: Imu, cfg: AttitudeConfig, clock: Clock, device_zero: bool = True) -> Calibration:
-    """The whole procedure on a started IMU: stillness pre-check, device zeroing, gravity window.
-
-    Raises :class:`RoverMoving` (nothing zeroed when the pre-check fails) or
-    :class:`ZeroingError`; device errors (DeviceDetached, DeviceTimeout) pass through.
-    """
-    problem = precheck_problem(window_stats(await _collect(imu, PRECHECK_S)), cfg)
-    if problem:
-        raise RoverMoving(problem)
-    since_s = None
-    if device_zero:
-        await imu.zero_gyro()
-        since_s = clock.now_s()
-    window = await _collect(imu, cfg.zeroing_window_s, since_s)
-    return calibrate(window, cfg, clock.now_s(), device_zeroed=device_zero)

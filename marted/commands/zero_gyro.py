@@ -1,4 +1,9 @@
-"""``marted zero-gyro``: check stillness, zero the gyro, calibrate gravity, save it atomically."""
+"""``marted zero-gyro``: check stillness, zero the gyro, calibrate gravity, save it atomically.
+
+The procedure is :func:`marted.zeroing.run_zeroing` (the daemon's too), retried as the
+config's ``mission.zeroing_attempts`` / ``mission.zeroing_retry_s`` say; exit 3 when the rover
+never kept still.
+"""
 
 from __future__ import annotations
 
@@ -24,17 +29,19 @@ async def zero_and_save(config: Any, write: bool = True, rig: Any = None) -> dic
     """Open the IMU named by the config, run the zeroing, write the calibration; the report."""
     import asyncio
 
-    from marted.attitude.zeroing import write_calibration, zero_gyro
     from marted.clock import LoopClock
     from marted.config import state_path
     from marted.hal import open_imu
+    from marted.io.calibration import write_calibration
+    from marted.zeroing import ImuZeroingIo, run_zeroing
 
     clock = LoopClock(asyncio.get_running_loop())
     # Only the IMU is built: zeroing needs no LIDAR, servo or CAN (nor the DBC file).
     imu = open_imu(config, clock, rig)
     await imu.start()
     try:
-        cal = await zero_gyro(imu, config.attitude, clock)
+        cal = await run_zeroing(ImuZeroingIo(imu, clock), config.attitude,
+                                attempts=config.mission.zeroing_attempts, retry_s=config.mission.zeroing_retry_s)
     finally:
         await imu.stop()
     doc = cal.to_json()

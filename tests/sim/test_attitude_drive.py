@@ -19,13 +19,14 @@ import pytest
 
 from marted import cli, hal
 from marted.attitude import campaign, drive_profile
-from marted.attitude.zeroing import RoverMoving, zero_gyro
+from marted.attitude.zeroing import RoverMoving
 from marted.clock import LoopClock, run
 from marted.commands.zero_gyro import zero_and_save
 from marted.config import Config
 from marted.messages import DriveCommand, ImuSample
 from marted.sim.rig import SimRig
 from marted.sim.world import World
+from marted.zeroing import ImuZeroingIo, run_zeroing
 
 DEG = math.pi / 180.0
 START = {"x_m": 0.8, "y_m": 1.89, "yaw_deg": 0.0}
@@ -106,7 +107,7 @@ def test_zero_gyro_refuses_while_the_rover_drives(tmp_path: Path) -> None:
         try:
             await asyncio.sleep(0.5)
             with pytest.raises(RoverMoving) as info:
-                await zero_gyro(devices.imu, config.attitude, clock)
+                await run_zeroing(ImuZeroingIo(devices.imu, clock), config.attitude, attempts=2, retry_s=1.0)
             return str(info.value)
         finally:
             task.cancel()
@@ -115,7 +116,7 @@ def test_zero_gyro_refuses_while_the_rover_drives(tmp_path: Path) -> None:
             await devices.imu.stop()
 
     message = run(main(), virtual=True)
-    assert message.startswith("rover is not still, refusing to zero: ")
+    assert message.startswith("rover is not still, refusing to zero: ") and message.endswith(" (tried 2 times)")
     assert not (tmp_path / "state" / "calibration.json").exists()
 
 

@@ -1,10 +1,9 @@
-"""Zeroing: stillness statistics, calibration, atomic calibration file."""
+"""Zeroing: stillness statistics and the calibration (pure)."""
 
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
+import pickle
 
 import numpy as np
 import pytest
@@ -67,54 +66,8 @@ def test_bad_samples_are_counted_and_too_few_is_an_error() -> None:
         zeroing.window_stats([*samples[:5], nan])
 
 
-def test_calibration_file_round_trip_and_atomic_replace(tmp_path: Path) -> None:
-    cal = zeroing.calibrate(window(1 * DEG, -2 * DEG), CFG, 5.0, device_zeroed=True)
-    path = tmp_path / "state" / "calibration.json"
-    assert zeroing.write_calibration(path, cal) == path
-    assert zeroing.read_calibration(path) == cal
-    doc = json.loads(path.read_text())
-    assert doc["version"] == 1 and doc["roll_deg"] == pytest.approx(1.0, abs=0.01)
-    # A second write replaces it whole and leaves no temporary file behind.
-    cal2 = zeroing.calibrate(window(0.0, 0.0, seed=3), CFG, 9.0, device_zeroed=False)
-    zeroing.write_calibration(path, cal2)
-    assert zeroing.read_calibration(path) == cal2
-    assert sorted(p.name for p in path.parent.iterdir()) == ["calibration.json"]
-
-
-def test_failed_replace_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    cal = zeroing.calibrate(window(0.0, 0.0), CFG, 5.0, device_zeroed=True)
-    path = tmp_path / "calibration.json"
-    zeroing.write_calibration(path, cal)
-    before = path.read_bytes()
-
-    def broken_replace(src: object, dst: object) -> None:
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(zeroing.os, "replace", broken_replace)
-    with pytest.raises(OSError, match="No space left"):
-        zeroing.write_calibration(path, zeroing.calibrate(window(0.0, 0.0, seed=9), CFG, 6.0, True))
-    assert path.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["calibration.json"]
-
-
-@pytest.mark.parametrize(("text", "message"), [
-    ("not json", "cannot read calibration"),
-    ("[1, 2]", "is not a JSON object"),
-    ('{"version": 7}', "calibration version 7 is not 1"),
-    ('{"version": 1, "t_s": 0}', "calibration is malformed: KeyError"),
-])
-def test_malformed_calibration_files(tmp_path: Path, text: str, message: str) -> None:
-    path = tmp_path / "c.json"
-    path.write_text(text)
-    with pytest.raises(zeroing.ZeroingError, match=message):
-        zeroing.read_calibration(path)
-
-
-def test_non_finite_calibration_is_rejected(tmp_path: Path) -> None:
-    cal = zeroing.calibrate(window(0.0, 0.0), CFG, 5.0, device_zeroed=True)
-    doc = cal.to_json()
-    doc["roll_rad"] = math.nan
-    path = tmp_path / "c.json"
-    path.write_text(json.dumps(doc))
-    with pytest.raises(zeroing.ZeroingError, match="non-finite"):
-        zeroing.read_calibration(path)
+def test_rover_moving_survives_pickling_with_its_fields() -> None:
+    err = zeroing.RoverMoving("gyro varies by up to 3.000 deg/s", attempts=4)
+    back = pickle.loads(pickle.dumps(err))
+    assert (back.reason, back.attempts, str(back)) == (err.reason, 4, str(err))
+    assert str(err) == "rover is not still, refusing to zero: gyro varies by up to 3.000 deg/s (tried 4 times)"
