@@ -30,7 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args(argv)
 
-    from marted.attitude import campaign, drive_profile
+    from marted.attitude import drive_profile
+    from marted.bench import attitude_campaign as campaign
     from marted.config import Config
 
     config = Config()

@@ -15,7 +15,8 @@ from marted.bench import BenchCase
 
 def _ahrs_setup(mode: str, with_speed: bool = False) -> Callable[[], Callable[[], object]]:
     def setup() -> Callable[[], object]:
-        from marted.attitude import ahrs, campaign, drive_profile
+        from marted.attitude import ahrs, drive_profile
+        from marted.bench import attitude_campaign as campaign
         from marted.config import Config
 
         config = Config()

@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 
 from marted import cli, hal
-from marted.attitude import campaign, drive_profile
+from marted.attitude import drive_profile
 from marted.attitude.zeroing import RoverMoving
+from marted.bench import attitude_campaign as campaign
 from marted.clock import LoopClock, run
 from marted.commands.zero_gyro import zero_and_save
 from marted.config import Config

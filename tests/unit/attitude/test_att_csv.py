@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from marted import cli
-from marted.attitude import campaign, drive_profile, imu_csv
+from marted.attitude import drive_profile, imu_csv
+from marted.bench import attitude_campaign as campaign
 from marted.config import AttitudeConfig, Config
 
 HEADER = "t_ms,ax_g,ay_g,az_g,gx_dps,gy_dps,gz_dps"

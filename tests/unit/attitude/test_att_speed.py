@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from marted.attitude import ahrs, campaign
+from marted.attitude import ahrs
 from marted.attitude import rotation as rot
 from marted.attitude.drive_profile import generate
+from marted.bench import attitude_campaign as campaign
 from marted.config import Config, SimImuConfig
 from marted.messages import ImuSample
 from marted.sim.imu_model import ImuModel

@@ -1,8 +1,8 @@
 """Seeded AHRS and SASS campaigns against ground truth (used by tests, the bench and tools/).
 
-Not imported by the daemon: it drives the simulator's IMU model (:mod:`marted.sim.imu_model`)
-and servo model (:mod:`marted.sim.servo_model`) with a ground-truth drive
-(:mod:`marted.attitude.drive_profile`) and scores the estimates.
+It drives the simulator's IMU model (:mod:`marted.sim.imu_model`) and servo model
+(:mod:`marted.sim.servo_model`) with a ground-truth drive (:mod:`marted.attitude.drive_profile`)
+and scores the estimates, so it lives with the benchmarks, outside the pure attitude package.
 
 One drive: the device zeroes its gyro at t = 0 while still, the zeroing window averages
 accelerometer (and gyro) from the end of the device zeroing to the end of the still start, the
@@ -23,10 +23,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from marted.attitude import ahrs, sass
-from marted.attitude.drive_profile import DriveProfile, generate
+from marted.attitude.drive_profile import DriveProfile, euler_to_matrices, generate
 from marted.attitude.zeroing import calibrate
 from marted.config import Config
+from marted.geometry import wrap_pi_array
 from marted.messages import FloatArray, ImuSample
+from marted.sim.imu_model import ImuModel
+from marted.sim.servo_model import GimbalServos
 
 
 @dataclass(frozen=True)
@@ -67,15 +70,8 @@ class DriveResult:
         return float(self.t_s[over[0]]) if over.size else None
 
 
-def _wrap(a: FloatArray) -> FloatArray:
-    out: FloatArray = (a + np.pi) % (2.0 * np.pi) - np.pi
-    return out
-
-
 def simulate_samples(profile: DriveProfile, config: Config, seed: int) -> list[ImuSample]:
     """IMU samples for the profile; the device zeroes its gyro right after the first sample."""
-    from marted.sim.imu_model import ImuModel
-
     imu = ImuModel(config.sim.imu, np.random.default_rng(seed), config.imu.data_interval_ms)
     out = []
     R, w, a = profile.R, profile.omega_body_rad_s, profile.accel_arena_m_s2
@@ -136,8 +132,6 @@ def run_drive(seed: int, config: Config, mode: ahrs.Mode = "fused", duration_s: 
     servos = None
     next_gimbal_s = float(t[k_end])
     if with_sass:
-        from marted.sim.servo_model import GimbalServos
-
         servos = GimbalServos(config.gimbal, float(t[k_end]))
     for i, k in enumerate(range(k_end, t.shape[0])):
         state = ahrs.update(state, samples[k], params, speed[k])
@@ -155,9 +149,9 @@ def run_drive(seed: int, config: Config, mode: ahrs.Mode = "fused", duration_s: 
                                          limiter.roll_off_rad, limiter.pitch_off_rad)
     return DriveResult(
         seed=seed, mode=mode, with_speed=with_speed, t_s=t[k_end:],
-        roll_err_rad=_wrap(est[:, 0] - profile.roll_rad[k_end:]),
-        pitch_err_rad=_wrap(est[:, 1] - profile.pitch_rad[k_end:]),
-        yaw_err_rad=_wrap(est[:, 2] - profile.yaw_rad[k_end:]),
+        roll_err_rad=wrap_pi_array(est[:, 0] - profile.roll_rad[k_end:]),
+        pitch_err_rad=wrap_pi_array(est[:, 1] - profile.pitch_rad[k_end:]),
+        yaw_err_rad=wrap_pi_array(est[:, 2] - profile.yaw_rad[k_end:]),
         tilt_sigma_rad=sigma, scan_tilt_rad=scan,
         moving_fraction=float(np.mean(profile.moving[k_end:])),
     )
@@ -165,8 +159,6 @@ def run_drive(seed: int, config: Config, mode: ahrs.Mode = "fused", duration_s: 
 
 def still_profile(duration_s: float, dt_s: float, roll_rad: float = 0.0, pitch_rad: float = 0.0) -> DriveProfile:
     """A rover standing still at a fixed attitude (the thesis' drift test, section 2.4)."""
-    from marted.attitude.drive_profile import euler_to_matrices
-
     n = round(duration_s / dt_s) + 1
     t = np.arange(n, dtype=np.float64) * dt_s
     roll = np.full(n, roll_rad)
