@@ -18,9 +18,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-
-def wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+from marted.geometry import wrap_pi
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,4 +1,5 @@
-"""Small rotation helpers on row-major 3x3 tuples (pure Python: faster than numpy at this size).
+"""Rotation algebra on row-major 3x3 tuples for the 16 ms AHRS loop (pure Python: faster than
+numpy at this size); the elementary rotations and angle wrapping are :mod:`marted.geometry`.
 
 A matrix is a 9-tuple ``(r00, r01, r02, r10, ..., r22)``. Attitude is the rotation body -> arena,
 ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (see :mod:`marted.messages`), so ``R @ v_body = v_arena``.
@@ -7,6 +8,10 @@ A matrix is a 9-tuple ``(r00, r01, r02, r10, ..., r22)``. Attitude is the rotati
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from marted.geometry import FloatArray
 
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]
 Vec3 = tuple[float, float, float]
@@ -17,19 +22,11 @@ IDENTITY: Mat3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 _SERIES_SIGMA_RAD = 1e-4
 
 
-def rot_x(a_rad: float) -> Mat3:
-    c, s = math.cos(a_rad), math.sin(a_rad)
-    return (1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
-
-
-def rot_y(a_rad: float) -> Mat3:
-    c, s = math.cos(a_rad), math.sin(a_rad)
-    return (c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
-
-
-def rot_z(a_rad: float) -> Mat3:
-    c, s = math.cos(a_rad), math.sin(a_rad)
-    return (c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+def from_array(m: FloatArray) -> Mat3:
+    """A numpy 3x3 matrix (e.g. :func:`marted.geometry.rot_z`) as a 9-tuple, values unchanged."""
+    a = m.ravel().tolist()
+    return (float(a[0]), float(a[1]), float(a[2]), float(a[3]), float(a[4]), float(a[5]),
+            float(a[6]), float(a[7]), float(a[8]))
 
 
 def from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Mat3:
@@ -127,8 +124,3 @@ def angle_between(u: Vec3, v: Vec3) -> float:
     cy = u[2] * v[0] - u[0] * v[2]
     cz = u[0] * v[1] - u[1] * v[0]
     return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), u[0] * v[0] + u[1] * v[1] + u[2] * v[2])
-
-
-def wrap_pi(a_rad: float) -> float:
-    """``a`` wrapped to [-pi, pi)."""
-    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi

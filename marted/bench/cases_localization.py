@@ -18,6 +18,7 @@ import numpy as np
 
 from marted.bench import BenchCase
 from marted.config import Config
+from marted.geometry import wrap_pi
 from marted.localization.matching import Fix, Localizer
 from marted.messages import FloatArray
 
@@ -105,7 +106,7 @@ class Scene:
 def _judge(fix: Fix, mode: str, xs: float, ys: float, yaws: float) -> Trial:
     if not fix.ok:
         return Trial(mode, False, fix.reason, math.inf, math.inf, len(fix.candidates))
-    dyaw = (fix.yaw_rad - yaws + math.pi) % (2 * math.pi) - math.pi
+    dyaw = wrap_pi(fix.yaw_rad - yaws)
     return Trial(mode, True, "", math.hypot(fix.x_m - xs, fix.y_m - ys), abs(math.degrees(dyaw)),
                  len(fix.candidates))
 

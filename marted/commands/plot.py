@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from marted.commands import add_config_argument, check_output_dir, config_from_args
+from marted.geometry import wrap_pi_array
 
 NAME = "plot"
 HELP = "draw figures of a recorded run: map with obstacles and paths, attitude error, localization fixes"
@@ -99,11 +100,6 @@ def _num(v: Any) -> float:
     return float(v) if v is not None else math.nan
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    wrapped: np.ndarray = (a + np.pi) % (2 * np.pi) - np.pi
-    return wrapped
-
-
 def _rms(a: np.ndarray) -> float:
     a = a[np.isfinite(a)]
     return float(np.sqrt(np.mean(a * a))) if a.size else math.nan
@@ -117,7 +113,7 @@ def attitude_error_deg(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     att = att[inside]
     roll = np.interp(att[:, 0], tru[:, 0], tru[:, 4])
     pitch = np.interp(att[:, 0], tru[:, 0], tru[:, 5])
-    return att[:, 0], np.degrees(_wrap(att[:, 1] - roll)), np.degrees(_wrap(att[:, 2] - pitch))
+    return att[:, 0], np.degrees(wrap_pi_array(att[:, 1] - roll)), np.degrees(wrap_pi_array(att[:, 2] - pitch))
 
 
 def fix_error(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -127,7 +123,7 @@ def fix_error(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     x = np.interp(fixes[:, 0], tru[:, 0], tru[:, 1])
     y = np.interp(fixes[:, 0], tru[:, 0], tru[:, 2])
     yaw = np.interp(fixes[:, 0], tru[:, 0], np.unwrap(tru[:, 3]))
-    return fixes[:, 0], np.hypot(fixes[:, 1] - x, fixes[:, 2] - y), np.degrees(_wrap(fixes[:, 3] - yaw))
+    return fixes[:, 0], np.hypot(fixes[:, 1] - x, fixes[:, 2] - y), np.degrees(wrap_pi_array(fixes[:, 3] - yaw))
 
 
 def lidar_fix_error(run: Run) -> tuple[np.ndarray, np.ndarray]:

@@ -25,6 +25,7 @@ import numpy.typing as npt
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.errors import MartedError
+from marted.geometry import wrap_pi
 from marted.messages import Cell, OccupancyGrid, Waypoint
 from marted.planning.astar import (
     ANY_HEADING,
@@ -96,14 +97,10 @@ class TierOutcome:
     reason: str
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def lattice_heading(yaw_rad: float) -> tuple[int, float]:
     """Nearest lattice heading and the snap error in radians."""
     h = round(yaw_rad / _STEP_RAD)
-    return h % 8, abs(_wrap(yaw_rad - h * _STEP_RAD))
+    return h % 8, abs(wrap_pi(yaw_rad - h * _STEP_RAD))
 
 
 def check_grid(grid: OccupancyGrid) -> None:
@@ -212,9 +209,9 @@ def assemble(grid: OccupancyGrid, maps: TierMaps, outcome: TierOutcome, start: W
             length += leg
         else:
             yaw = goal_yaw_rad if goal_yaw_rad is not None else heading
-        if abs(_wrap(yaw - heading)) > TURN_MIN_RAD:
+        if abs(wrap_pi(yaw - heading)) > TURN_MIN_RAD:
             turns += 1
-        waypoints.append(Waypoint(x, y, _wrap(yaw)))
+        waypoints.append(Waypoint(x, y, wrap_pi(yaw)))
         heading = yaw
     cell = states // 8
     lattice = np.stack([cell // cols, cell % cols, states % 8], axis=1)

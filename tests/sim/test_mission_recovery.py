@@ -12,8 +12,8 @@ from typing import Any
 
 from marted import clock
 from marted.config import Config, load
-from marted.control import wrap_pi
 from marted.daemon import Daemon, MissionFault
+from marted.geometry import wrap_pi
 from marted.hal import open_devices
 from marted.messages import Cell, Waypoint
 from marted.mission import Mission

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from marted import geometry
 from marted.attitude import ahrs
 from marted.attitude import rotation as rot
 from marted.bench import attitude_campaign as campaign
@@ -176,12 +177,12 @@ def test_correct_yaw_moves_heading_only_and_learns_the_z_bias() -> None:
         gyro = (-rate_z * g[0], -rate_z * g[1], -rate_z * g[2] + bias_z)
         state = ahrs.update(state, sample(16.0 * k, accel=g, gyro=gyro), params)
         if k % 31 == 0:  # a LIDAR heading about every 0.5 s
-            state = ahrs.correct_yaw(state, rot.wrap_pi(true_yaw), 0.3)
+            state = ahrs.correct_yaw(state, geometry.wrap_pi(true_yaw), 0.3)
     roll, pitch, yaw = state.roll_pitch_yaw_rad
     # Tilt about the body axes is not touched by heading corrections (the body turns under it,
     # so compare the tilt magnitude).
     assert math.hypot(roll, pitch) == pytest.approx(math.hypot(roll0, pitch0), abs=0.05 * DEG)
-    assert abs(rot.wrap_pi(yaw - true_yaw)) < 0.1 * DEG
+    assert abs(geometry.wrap_pi(yaw - true_yaw)) < 0.1 * DEG
     assert math.degrees(state.bias_rad_s[2]) == pytest.approx(bias_z, abs=0.01)
 
 

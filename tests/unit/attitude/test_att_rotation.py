@@ -1,4 +1,4 @@
-"""Rotation helpers against scipy's independent implementation."""
+"""Rotation helpers (attitude tuples and marted.geometry) against scipy's independent implementation."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from marted import geometry
 from marted.attitude import rotation as rot
 
 
@@ -21,7 +22,10 @@ def test_from_euler_is_rz_ry_rx() -> None:
         r, p, y = rng.uniform(-3, 3), rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)
         expected = Rotation.from_euler("ZYX", [y, p, r]).as_matrix()
         assert np.allclose(as_np(rot.from_euler(r, p, y)), expected, atol=1e-12)
-        assert np.allclose(as_np(rot.mul(rot.rot_z(y), rot.mul(rot.rot_y(p), rot.rot_x(r)))), expected, atol=1e-12)
+        rz, ry, rx = (rot.from_array(m) for m in (geometry.rot_z(y), geometry.rot_y(p), geometry.rot_x(r)))
+        assert np.allclose(as_np(rot.mul(rz, rot.mul(ry, rx))), expected, atol=1e-12)
+        assert np.allclose(geometry.rot_z(y) @ geometry.rot_y(p) @ geometry.rot_x(r), expected, atol=1e-12)
+        assert as_np(rot.from_array(expected)).tobytes() == expected.tobytes()
 
 
 def test_to_euler_round_trip_and_quadrants() -> None:
@@ -70,3 +74,12 @@ def test_angle_between_is_accurate_near_zero() -> None:
     b = (math.sin(1e-9), 0.0, math.cos(1e-9))
     assert rot.angle_between(a, b) == pytest.approx(1e-9, rel=1e-6)
     assert rot.angle_between(a, (0.0, 0.0, -1.0)) == pytest.approx(math.pi)
+
+
+def test_wrap_pi_scalar_and_array_agree_and_stay_in_range() -> None:
+    a = np.concatenate([np.linspace(-20.0, 20.0, 4001), [-math.pi, math.pi, 0.0, 3 * math.pi]])
+    wrapped = geometry.wrap_pi_array(a)
+    assert np.all((wrapped >= -math.pi) & (wrapped < math.pi))
+    assert np.allclose(np.sin(wrapped), np.sin(a), atol=1e-12) and np.allclose(np.cos(wrapped), np.cos(a), atol=1e-12)
+    assert [geometry.wrap_pi(float(v)) for v in a] == wrapped.tolist()
+    assert geometry.wrap_pi(math.pi) == -math.pi

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from marted import geometry
 from marted.attitude import ahrs
-from marted.attitude import rotation as rot
 from marted.attitude.drive_profile import generate
 from marted.bench import attitude_campaign as campaign
 from marted.config import Config, SimImuConfig
@@ -44,7 +44,7 @@ def circle_drive(speed_scale: float | None, seed: int = 4, duration_s: float = 6
         t = k * DT_S
         moving = t >= still_s
         yaw = W_RAD_S * (t - still_s) if moving else 0.0
-        R = np.array(rot.rot_z(yaw)).reshape(3, 3)
+        R = geometry.rot_z(yaw)
         omega = np.array([0.0, 0.0, W_RAD_S if moving else 0.0])
         # Centripetal acceleration toward the circle's centre (left of the heading).
         a = V_M_S * W_RAD_S * np.array([-math.sin(yaw), math.cos(yaw), 0.0]) if moving else np.zeros(3)

@@ -11,7 +11,8 @@ import math
 
 import pytest
 
-from marted.control import FollowCommand, FollowParams, follow_step, wrap_pi
+from marted.control import FollowCommand, FollowParams, follow_step
+from marted.geometry import wrap_pi
 
 PARAMS = FollowParams(max_speed_m_s=0.4, max_accel_m_s2=0.8, max_turn_rate_rad_s=math.radians(45.0), track_m=0.5)
 DT_S = 0.02
