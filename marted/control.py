@@ -16,9 +16,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from marted.geometry import wrap_pi
+
+if TYPE_CHECKING:
+    from marted.config import RoverConfig
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,6 +39,11 @@ class FollowParams:
     min_speed_m_s: float = 0.03
     # Backing up the LIDAR sees nothing ahead of the motion: slower, over ground already driven.
     reverse_speed_m_s: float = 0.2
+
+    @classmethod
+    def from_config(cls, rover: RoverConfig) -> FollowParams:
+        """The rover's limits and track; the controller gains keep their defaults."""
+        return cls(rover.max_speed_m_s, rover.max_accel_m_s2, math.radians(rover.max_turn_rate_dps), rover.track_m)
 
 
 @dataclass(frozen=True, slots=True)

@@ -149,7 +149,7 @@ class Daemon:
         self._zeroing: list[Any] | None = None
         self.calibration: zeroing.Calibration | None = None
         # Gimbal.
-        self.sass = sass.GimbalRateLimiter(sass.SassParams.from_config(config))
+        self.sass = sass.GimbalRateLimiter(sass.SassParams.from_config(config.gimbal, config.sass))
         self.offsets_changed_s = -math.inf  # when a sweep last moved the scan plane off level
         # Pose.
         self.localizer = Localizer(config)
@@ -859,7 +859,7 @@ class Daemon:
 
     def warm_up(self) -> None:
         """Compile every numba kernel before READY (first calls would otherwise take seconds)."""
-        from marted.planning.planner import warm_up as planning_warm_up
+        from marted.planning.warm import warm_up as planning_warm_up
 
         planning_warm_up()
         from marted.perception.warm import warm_up as perception_warm_up

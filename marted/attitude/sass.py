@@ -1,23 +1,16 @@
 """SASS: servo angles that keep the LIDAR scan plane level (thesis section 2.3.2), pure.
 
-Kinematics (frames in :mod:`marted.messages`). The body attitude is
-``R_b = Rz(yaw) Ry(pitch) Rx(roll)``, the mount ``R_sensor_in_body = Rx(g_roll) Ry(g_pitch)``,
-so the sensor's z axis (the scan-plane normal) in the arena is ``R_b Rx(g_roll) Ry(g_pitch) e_z``.
-The wanted normal is arena z, tipped by the user offsets in the level (heading) frame
-``H = Rz(yaw)``: ``d = H Rx(roll_off) Ry(pitch_off) e_z`` (so on a flat rover the gimbal angles
-equal the offsets). In the body that is ``v = R_b^T d = Rx(roll)^T Ry(pitch)^T Rx(roll_off)
-Ry(pitch_off) e_z`` (yaw cancels), and since ``Rx(a) Ry(b) e_z = (sin b, -sin a cos b,
-cos a cos b)`` the exact inverse is ``g_pitch = atan2(v_x, hypot(v_y, v_z))``,
-``g_roll = atan2(-v_y, v_z)``. For this mount order negating the body roll and pitch (the
-thesis' inverse angle method) happens to be exact for a level plane and for pitch-only offsets
-(``Ry(p) Rx(r) Rx(-r) Ry(po - p) = Ry(po)``), but not once a roll offset is added: with a 10 deg
-roll offset at 10 deg body roll and pitch it leaves 0.21 deg of tilt, hence the exact solution.
-Two axes fix the normal, not the rotation about it (scan-plane yaw is free).
-
-The targets lead the attitude by ``lead_s`` (the servos hold each target for a whole update
-period and need time to slew), are clamped to the travel, and change at most at the servo rate.
-The residual tilt is the angle between the normal the clamped, rate-limited angles give and the
-wanted one: zero offsets make it the scan plane's tilt from level.
+The body attitude is ``R_b = Rz(yaw) Ry(pitch) Rx(roll)``, the mount ``Rx(g_roll) Ry(g_pitch)``
+(:mod:`marted.messages`). The wanted scan-plane normal is arena z tipped by the user offsets in
+the heading frame, ``d = Rz(yaw) Rx(roll_off) Ry(pitch_off) e_z``; in the body
+``v = Rx(roll)^T Ry(pitch)^T Rx(roll_off) Ry(pitch_off) e_z`` (yaw cancels), and since
+``Rx(a) Ry(b) e_z = (sin b, -sin a cos b, cos a cos b)`` the exact inverse is
+``g_pitch = atan2(v_x, hypot(v_y, v_z))``, ``g_roll = atan2(-v_y, v_z)``. The thesis' inverse
+angle method (negate roll and pitch) is exact only without a roll offset (10 deg of roll offset
+at 10 deg body roll and pitch leaves 0.21 deg of tilt). Two axes fix the normal, not the
+scan-plane yaw. The targets lead the attitude by ``lead_s`` (the servos hold each target a
+whole period and need time to slew), are clamped to the travel and rate-limited; the residual
+tilt is the angle between the normal those angles give and the wanted one.
 """
 
 from __future__ import annotations
@@ -30,7 +23,7 @@ from marted.attitude import rotation as rot
 from marted.attitude.rotation import Vec3
 
 if TYPE_CHECKING:
-    from marted.config import Config
+    from marted.config import GimbalConfig, SassConfig
 
 _DEG = math.pi / 180.0
 
@@ -44,13 +37,13 @@ class SassParams:
     pitch_offset_rad: float = 0.0
 
     @classmethod
-    def from_config(cls, config: Config) -> SassParams:
+    def from_config(cls, gimbal: GimbalConfig, sass: SassConfig) -> SassParams:
         return cls(
-            travel_rad=config.gimbal.travel_deg * _DEG,
-            rate_rad_s=config.gimbal.rate_dps * _DEG,
-            lead_s=config.sass.lead_ms / 1000.0,
-            roll_offset_rad=config.sass.roll_offset_deg * _DEG,
-            pitch_offset_rad=config.sass.pitch_offset_deg * _DEG,
+            travel_rad=gimbal.travel_deg * _DEG,
+            rate_rad_s=gimbal.rate_dps * _DEG,
+            lead_s=sass.lead_ms / 1000.0,
+            roll_offset_rad=sass.roll_offset_deg * _DEG,
+            pitch_offset_rad=sass.pitch_offset_deg * _DEG,
         )
 
 

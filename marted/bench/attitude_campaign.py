@@ -3,7 +3,6 @@
 It drives the simulator's IMU model (:mod:`marted.sim.imu_model`) and servo model
 (:mod:`marted.sim.servo_model`) with a ground-truth drive (:mod:`marted.attitude.drive_profile`)
 and scores the estimates, so it lives with the benchmarks, outside the pure attitude package.
-
 One drive: the device zeroes its gyro at t = 0 while still, the zeroing window averages
 accelerometer (and gyro) from the end of the device zeroing to the end of the still start, the
 AHRS starts from that calibration and runs every sample; every ``gimbal_period_ms`` the SASS
@@ -126,7 +125,7 @@ def run_drive(seed: int, config: Config, mode: ahrs.Mode = "fused", duration_s: 
     est = np.empty((n, 3))
     sigma = np.empty(n)
     scan = np.empty(n if with_sass else 0)
-    sp = sass.SassParams.from_config(config)
+    sp = sass.SassParams.from_config(config.gimbal, config.sass)
     limiter = sass.GimbalRateLimiter(sp)
     period_s = config.tasks.gimbal_period_ms / 1000.0
     servos = None

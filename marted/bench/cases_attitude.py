@@ -53,7 +53,7 @@ def _sass_setup() -> Callable[[], object]:
     from marted.config import Config
 
     config = Config()
-    limiter = sass.GimbalRateLimiter(sass.SassParams.from_config(config))
+    limiter = sass.GimbalRateLimiter(sass.SassParams.from_config(config.gimbal, config.sass))
     t = itertools.count()
 
     def one() -> object:

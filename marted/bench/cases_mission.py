@@ -97,7 +97,7 @@ def _mission_plan_queries() -> list[Query]:
 def _mission_paired() -> dict[str, list[float]]:
     from marted.bench.cases_planning import paired_times
     from marted.config import load
-    from marted.planning.planner import warm_up
+    from marted.planning.warm import warm_up
 
     warm_up()
     config = load("configs/sim.toml")

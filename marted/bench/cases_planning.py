@@ -26,14 +26,15 @@ from collections.abc import Callable
 import numpy as np
 
 from marted.bench import BenchCase
+from marted.bench.peers.dstar import DStarLite
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid, Waypoint
-from marted.planning.astar import STRAIGHT
-from marted.planning.dstar import DStarLite
+from marted.planning.lattice import STRAIGHT
 from marted.planning.layout import boxed_goal, random_rmc_layout
-from marted.planning.planner import Planner, PlanResult, TierOutcome, assemble, lattice_heading, locate, warm_up
+from marted.planning.planner import Planner, PlanResult, TierOutcome, assemble, lattice_heading, locate
 from marted.planning.replan import Replanner, changed_windows
 from marted.planning.tiers import TierMaps, build_tier_maps
+from marted.planning.warm import warm_up
 
 START = Waypoint(0.75, 1.2, 0.0)
 GOAL = (6.0, 2.0)

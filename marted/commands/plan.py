@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
 
     from marted.io.grid import read_grid
     from marted.messages import Waypoint
-    from marted.planning.planner import Planner, warm_up
+    from marted.planning.planner import Planner
+    from marted.planning.warm import warm_up
 
     config = config_from_args(args)
     grid = read_grid(args.map)

@@ -2,5 +2,5 @@
 
 Entry points: :class:`marted.planning.planner.Planner` (plan from scratch),
 :class:`marted.planning.replan.Replanner` (a stream of sweeps), and
-:func:`marted.planning.planner.warm_up` (compile the kernels before the daemon is READY).
+:func:`marted.planning.warm.warm_up` (compile the kernels before the daemon is READY).
 """

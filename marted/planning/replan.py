@@ -1,43 +1,17 @@
-"""Replanning after a sweep changes part of the grid.
+"""Replanning after a sweep changes part of the grid: same answer as a fresh plan, less work.
 
-A :class:`Replanner` keeps each tier's inflated maps (with the grid they belong to) and the
-last answer. On a new grid of the same geometry it
-
-1. patches only the windows around the changed cells (tight boxes per 16 x 16 tile, merged when
-   close), and only for the tiers the plan needs: cell masks in the windows, inflation and costs
-   in the windows grown by the inflation reach, the shallow zone only when a tier has shallow
-   cells (:func:`~marted.planning.tiers.build_tier_maps`; the result equals a rebuild bit for
-   bit). When the grown windows would cover ``REBUILD_SHARE`` of the grid (a new field) the
-   maps are rebuilt instead;
-2. reuses the last answer without searching when the change cannot have altered it: the start
-   and goal are the same, no tier up to the one that answered gained free cells or cheaper
-   cells (so failed tiers still fail and no path got cheaper), and every state and move of the
-   old lattice path is still allowed at the same cost (so its cost, the old optimum, is still
-   reachable and still a lower bound); the smoothing is redone on the new maps. Otherwise it
-   searches again on the patched maps, skipping the tiers that failed last time and whose
-   maps gained no free or cheaper cells (they must fail again).
-3. searches with each tier's :class:`~marted.planning.astar.HeuristicMemory`: Adaptive A*
-   (Koenig and Likhachev 2005: after a search to goal G every expanded state s learns
-   h(s) = g(G) - g(s)), the per-cell cost-to-go bounds as a running max, and the turn field
-   of :mod:`~marted.planning.astar`, repaired in a window round the cells blocked since the
-   last search and the start. All stay consistent while cells only get blocked or dearer and
-   do not depend on the start, which suits the daemon's pattern (start moving along the old
-   path, goal fixed). A tier's memory is forgotten (a new epoch: nothing is reallocated) when
-   its maps gain any free or cheaper cell (a cheaper move could make a kept value
-   overestimate), when the goal state changes, or on a new field.
-
-Why this option: it keeps the A* (optimality, tie-breaking, tiers) unchanged and costs a few
-arrays per tier. D* Lite over the same lattice (:mod:`marted.planning.dstar`, exact, kept with
-its bench cases for comparison) was measured on the same streams and is 4-5x slower than this
-(see that module). With the 2 m turn penalty, a rock on the path forces extra turns that no
-distance or learned bound foresees: a fresh plan expands every state within that slack before
-it gives up and computes the turn field (0.8 ms), while a replan repairs the field round the
-rock (about 0.2 ms) and searches a few hundred states. Learned values save expansions mainly
-behind the rock and when the start only moved (see tests/unit/planning/test_replan_adaptive.py).
-A grid differing from the last one in more than ``NEW_FIELD_SHARE`` of its cells is a new
-field: the replanner starts over, as a fresh plan does.
-
-Either way the answer has the cost and tier a fresh plan on the new grid has.
+A :class:`Replanner` keeps each tier's inflated maps and the last answer. On a new grid of the
+same geometry it (1) patches only windows round the changed cells, for the tiers the plan
+needs (bit for bit a rebuild; rebuilt instead past ``REBUILD_SHARE``); (2) reuses the last
+answer without a search when the change cannot have altered it (same request, no tier up to
+the answering one gained free or cheaper cells, every state and move of the old path still
+allowed at the same cost), redoing only the smoothing; otherwise (3) searches again, skipping
+tiers known to fail still, with each tier's :class:`~marted.planning.astar.HeuristicMemory`
+(Adaptive A*, Koenig and Likhachev 2005, and the repaired turn field), which stays consistent
+while cells only get blocked or dearer and is forgotten when a tier's maps gain a free or
+cheaper cell or the goal changes. A grid differing in more than ``NEW_FIELD_SHARE`` of its
+cells is a new field: it starts over. Either way the answer has the cost and tier a fresh plan
+on the new grid has.
 """
 
 from __future__ import annotations
@@ -50,8 +24,9 @@ from numba import njit
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid, Waypoint
-from marted.planning.astar import STRAIGHT, HeuristicMemory, SearchWorkspace
+from marted.planning.astar import HeuristicMemory, SearchWorkspace
 from marted.planning.inflate import cached_spans, kernel_reach
+from marted.planning.lattice import STRAIGHT
 from marted.planning.planner import PlanResult, TierOutcome, assemble, check_grid, plan_over_tiers
 from marted.planning.tiers import TierMaps, build_tier_maps
 

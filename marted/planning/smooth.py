@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from marted.planning.astar import displacement_class
+from marted.planning.lattice import displacement_class
 
 UInt8Array = npt.NDArray[np.uint8]
 

@@ -1,20 +1,16 @@
 """Fallback tiers: the inflated grids and cell costs each A* run searches over.
 
 The thesis ran A* up to three times with differing obstacle traversal when the goal was boxed
-in. Here:
+in (chapter 5). Tier 1: convex and concave cells are obstacles, full safety margin. Tier 2: the
+same obstacles, the margin scaled by ``tier2_margin_scale`` (the body radius never shrinks: a
+smaller one would plan a collision). Tier 3: as tier 2, but concave cells of known depth
+shallower than the wheel clearance are crossed at ``tier3_concave_cost`` per metre; concave
+cells of unknown depth stay obstacles.
 
-* tier 1: convex and concave cells are obstacles, full safety margin;
-* tier 2: the same obstacles, the margin scaled by ``tier2_margin_scale`` (the body radius
-  itself never shrinks: a smaller radius would plan a collision);
-* tier 3: as tier 2, but concave cells with a known depth shallower than the wheel clearance
-  are crossed; cells whose Forward footprint touches them cost ``tier3_concave_cost`` per metre.
-  Concave cells of unknown depth stay obstacles.
-
-Unknown cells are traversable at ``unknown_cost_factor`` per metre by default: the arena is
-mostly free ground, the obstacle area is only partly visible from the start, and the rover
-replans after every sweep, so blocking unknown cells would close the mining area until it has
-been seen. ``unknown_policy = "blocked"`` treats them as convex obstacles instead.
-Each tier's free sets contain the previous tier's, so a later tier can only find more paths.
+Unknown cells are traversable at ``unknown_cost_factor`` per metre by default (the obstacle
+area is only partly visible from the start and the rover replans after every sweep, so
+blocking them would close the mining area until seen); ``unknown_policy = "blocked"`` treats
+them as convex. Each tier's free sets contain the previous tier's.
 """
 
 from __future__ import annotations
@@ -27,8 +23,8 @@ from numba import njit
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid
-from marted.planning.astar import DIAGONAL, STRAIGHT
 from marted.planning.inflate import cached_spans, forward_radius_m, inflate, kernel_reach, turn_radius_m
+from marted.planning.lattice import DIAGONAL, STRAIGHT
 
 BoolArray = npt.NDArray[np.bool_]
 Int64Array = npt.NDArray[np.int64]

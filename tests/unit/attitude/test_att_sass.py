@@ -85,7 +85,7 @@ def test_lead_predicts_the_attitude_at_constant_rate() -> None:
 
 
 def test_non_finite_inputs_are_errors() -> None:
-    params = sass.SassParams.from_config(Config())
+    params = sass.SassParams.from_config(Config().gimbal, Config().sass)
     with pytest.raises(ValueError, match="SASS inputs must be finite"):
         sass.command(0.0, math.nan, 0.0, (0.0, 0.0, 0.0), params)
     with pytest.raises(ValueError, match="SASS inputs must be finite"):
@@ -98,6 +98,6 @@ def test_non_finite_inputs_are_errors() -> None:
 
 def test_params_from_config_units() -> None:
     cfg = Config().with_updates(sass={"roll_offset_deg": 2.0, "lead_ms": 40.0}, gimbal={"travel_deg": 30.0})
-    p = sass.SassParams.from_config(cfg)
+    p = sass.SassParams.from_config(cfg.gimbal, cfg.sass)
     assert p.roll_offset_rad == pytest.approx(2 * DEG) and p.lead_s == pytest.approx(0.04)
     assert p.travel_rad == pytest.approx(30 * DEG) and p.rate_rad_s == pytest.approx(260 * DEG)

@@ -133,3 +133,12 @@ def test_past_the_goal_is_arrived_in_either_direction() -> None:
     rev = follow_step(-0.2, 0.0, 0.0, (1.0, 0.0), (0.0, 0.0), PARAMS, False, None, True)
     assert fwd.mode == "arrived" and rev.mode == "arrived"
     assert fwd.remaining_m < 0.0 and rev.remaining_m < 0.0
+
+
+def test_params_from_the_rover_section() -> None:
+    from marted.config import Config
+
+    rover = Config().with_updates(rover={"max_turn_rate_dps": 30.0}).rover
+    p = FollowParams.from_config(rover)
+    assert (p.max_speed_m_s, p.max_accel_m_s2, p.track_m) == (rover.max_speed_m_s, rover.max_accel_m_s2, rover.track_m)
+    assert p.max_turn_rate_rad_s == pytest.approx(math.radians(30.0))

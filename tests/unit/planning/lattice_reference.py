@@ -5,7 +5,7 @@ from __future__ import annotations
 import heapq
 import math
 
-from marted.planning.astar import DX, DY
+from marted.planning.lattice import DX, DY
 
 
 def dijkstra(fwd, turn, cs, cd, turn_cost, start, goal):

@@ -6,17 +6,9 @@ import numpy as np
 import pytest
 from lattice_reference import dijkstra
 
-from marted.planning.astar import (
-    DIAGONAL,
-    DX,
-    DY,
-    STRAIGHT,
-    TURN_BOUND,
-    SearchWorkspace,
-    cost_to_go,
-    displacement_class,
-    run_search,
-)
+from marted.planning.astar import SearchWorkspace, run_search
+from marted.planning.cost_to_go import cost_to_go
+from marted.planning.lattice import DIAGONAL, DX, DY, STRAIGHT, TURN_BOUND, displacement_class
 
 
 def path_cost(states, fwd, turn, cs, cd, turn_cost, cols):

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from lattice_reference import dijkstra
 
-from marted.planning.astar import DIAGONAL, DX, DY, STRAIGHT, TURN_BOUND, displacement_class
-from marted.planning.dstar import DStarLite
+from marted.bench.peers.dstar import DStarLite
+from marted.planning.lattice import DIAGONAL, DX, DY, STRAIGHT, TURN_BOUND, displacement_class
 
 
 def path_cost(fwd, turn, cs, cd, turn_cost, states, cols):

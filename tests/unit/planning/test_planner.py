@@ -14,7 +14,7 @@ import pytest
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid, Waypoint
-from marted.planning.astar import DX, DY
+from marted.planning.lattice import DX, DY
 from marted.planning.layout import boxed_goal, random_rmc_layout
 from marted.planning.planner import (
     TURN_MIN_RAD,
@@ -268,10 +268,11 @@ def test_same_cell_start_and_goal_turns_in_place():
 
 _WARM_CHECK = """
 import importlib, json
-from marted.planning.planner import warm_up
+from marted.planning.warm import warm_up
 warm_up()
 mods = [importlib.import_module('marted.planning.' + m) for m in
-        ('astar', 'replan', 'tiers', 'inflate', 'smooth', 'planner', 'footprint')]
+        ('lattice', 'cost_to_go', 'turn_field', 'search', 'astar', 'replan', 'tiers', 'inflate', 'smooth',
+         'planner', 'footprint')]
 def signatures():
     return {m.__name__ + '.' + k: len(v.signatures) for m in mods for k, v in vars(m).items()
             if hasattr(v, 'signatures')}

@@ -10,18 +10,12 @@ from lattice_reference import dijkstra
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.messages import Cell, OccupancyGrid, Waypoint
-from marted.planning.astar import (
-    DIAGONAL,
-    EPOCH_SHIFT,
-    MAX_EPOCH,
-    STRAIGHT,
-    HeuristicMemory,
-    SearchWorkspace,
-    run_search,
-)
+from marted.planning.astar import HeuristicMemory, SearchWorkspace, run_search
+from marted.planning.lattice import DIAGONAL, STRAIGHT
 from marted.planning.layout import random_rmc_layout
 from marted.planning.planner import Planner, PlanningError
 from marted.planning.replan import Replanner
+from marted.planning.search import EPOCH_SHIFT, MAX_EPOCH
 
 ROVER = RoverConfig()
 PLANNING = PlanningConfig()

@@ -8,22 +8,12 @@ from test_astar import path_cost, random_case
 
 from marted.config import PlanningConfig, RoverConfig
 from marted.planning import astar
-from marted.planning.astar import (
-    DIAGONAL,
-    NO_ROUTE,
-    STRAIGHT,
-    TURN_BOUND,
-    HeuristicMemory,
-    SearchWorkspace,
-    displacement_class,
-    pad,
-    repair_turn_field,
-    run_search,
-    turn_field,
-)
+from marted.planning.astar import HeuristicMemory, SearchWorkspace, run_search
+from marted.planning.lattice import DIAGONAL, NO_ROUTE, STRAIGHT, TURN_BOUND, displacement_class
 from marted.planning.layout import random_rmc_layout
 from marted.planning.planner import lattice_heading, locate
 from marted.planning.tiers import build_tier_maps
+from marted.planning.turn_field import pad, repair_turn_field, turn_field
 
 DX = (1, 1, 0, -1, -1, -1, 0, 1)
 DY = (0, 1, 1, 1, 0, -1, -1, -1)

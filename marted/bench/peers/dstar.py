@@ -1,40 +1,17 @@
-"""D* Lite (Koenig and Likhachev 2002) over the (cell, heading) lattice of :mod:`astar`.
+"""D* Lite (Koenig and Likhachev 2002) over the planner's lattice: the replanner's bench peer.
 
-The search runs backwards from the goal: ``g[s]`` estimates the cost from state s to the goal,
-``rhs[s]`` is the one-step lookahead ``min over successors s' of c(s, s') + g[s']`` (0 at a
-goal state: the goal cell at any heading, or at the asked one). The lattice, the moves and
-their integer costs are those of :mod:`marted.planning.astar`, so the optimum is the same:
-
-* successors of (r, c, h): the forward move into (r + DY[h], c + DX[h], h) (Forward Grid free
-  there and, for a diagonal, at both corner cells; the destination cell's step cost) and the
-  two in-place turns (Turn Grid free at (r, c); the turn penalty);
-* predecessors of (r, c, h): the forward move from the cell behind in heading h, and the two
-  turns at (r, c).
-
-The queue key of a state is ``[min(g, rhs) + h(start, s), min(g, rhs)]`` with ``h`` the
-exact cell distance from the start (headings ignored, :func:`start_distance`) plus the turn
-penalty times the turn bound of :data:`~marted.planning.astar.TURN_BOUND` from the start
-heading to the state's heading. Both terms are consistent lower bounds on the cost from the
-start (the turn bound satisfies the triangle inequality: two arcs of headings sharing a
-heading join into one swept in at most the sum of their turns; tests/unit/planning/
-test_dstar.py checks the table). Because this distance depends on the start and the maps, each
-call recomputes every queued key for the current start, the reordering D* Lite's ``km``
-offset avoids; the offset needs one metric heuristic across starts and maps, which this is not.
-
-After a sweep the caller passes the new maps; every edge whose cost changed gets its source's
-``rhs`` recomputed (:func:`_apply_changes`), and :func:`_compute` repairs only the states
-whose keys are below the start's. The path is read by following, from the start, the
-successor with the least ``c + g``; its cost is ``rhs[start]``. Ties in the queue are broken by
-the smaller ``min(g, rhs)``, then the smaller state index, so every result is deterministic.
-
-Measured on the bench sweep streams (``marted bench --only planning.sweep``) this is not the
-replanner's search. From scratch it processes 2-9 times the states the forward A* expands
-(nearly all with keys below the optimum, not ties: the backward bound, from a goal that
-accepts any heading, leaves more slack than the forward one with the goal-side cost-to-go).
-After a rock on the path the cost rises by a few 2 m turns, so most states below the start's
-new key were never settled before and the repair is close to a fresh search; it wins only
-when the field has been searched around already. The bench cases
-``planning.sweep_*_dstar_50mm`` keep the comparison reproducible.
+Backwards from the goal: ``g[s]`` estimates the cost from state s to the goal, ``rhs[s]`` is
+the one-step lookahead ``min over successors s' of c(s, s') + g[s']`` (0 at a goal state). The
+lattice, moves and integer costs are those of :mod:`marted.planning.lattice`, so the optimum is
+the replanner's. A state's queue key is ``[min(g, rhs) + h(start, s), min(g, rhs)]`` with ``h``
+the exact cell distance from the start plus the turn penalty times
+:data:`~marted.planning.lattice.TURN_BOUND` from the start heading (both consistent; the turn
+bound satisfies the triangle inequality). This distance depends on the start and the maps, so
+each call recomputes every queued key instead of D* Lite's ``km`` offset. After a sweep every
+edge whose cost changed gets its source's ``rhs`` recomputed (:func:`_apply_changes`) and
+:func:`_compute` repairs the states whose keys are below the start's; the path follows the
+successor with the least ``c + g``. Ties: smaller ``min(g, rhs)``, then smaller state index.
+The bench cases ``planning.sweep_*_dstar_50mm`` compare it with the replanner.
 """
 
 from __future__ import annotations
@@ -43,230 +20,24 @@ import numpy as np
 import numpy.typing as npt
 from numba import njit
 
-from marted.planning.astar import (
-    DIAGONAL,
-    DX,
-    DY,
-    STRAIGHT,
-    TURN_BOUND,
-    UNREACHABLE,
-    cell_heap_pop,
-    cell_heap_push,
-    displacement_class,
+from marted.bench.peers.dstar_kernels import (
+    INF,
+    NOT_QUEUED,
+    _clean_top,
+    _forward_cost,
+    _grown,
+    _heur,
+    _is_goal,
+    _lookahead,
+    _pop_top,
+    _sift_down,
+    _update_vertex,
+    start_distance,
 )
+from marted.planning.lattice import DX, DY, TURN_BOUND
 
 Int64Array = npt.NDArray[np.int64]
 UInt8Array = npt.NDArray[np.uint8]
-
-INF = UNREACHABLE
-NOT_QUEUED = -1
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _heur(sr: int, sc: int, sh: int, s: int, cols: int, turn_cost: int, table: Int64Array,
-          dist: Int64Array) -> int:
-    """h(start, s): the distance bound ``dist`` from the start to s's cell plus the turn bound
-    from the start's heading to s's."""
-    cell = s // 8
-    r = cell // cols
-    c = cell % cols
-    return int(dist[r, c] + turn_cost * table[sh, displacement_class(c - sc, r - sr), s % 8])
-
-
-@njit(cache=True, nogil=True)
-def start_distance(fwd: UInt8Array, cs: Int64Array, cd: Int64Array, sr: int, sc: int,
-                   gr: int, gc: int) -> Int64Array:
-    """A consistent lower bound on the distance cost from the start cell to every cell.
-
-    Dijkstra from the start over the cell moves of the lattice (headings ignored: the same
-    corner rule and destination step costs) until the goal cell is settled; cells not settled
-    by then get max(last settled cost, octile distance), which is still a lower bound and
-    consistent with the settled ones (the argument of
-    :func:`~marted.planning.astar.absorb_cost_to_go`).
-    """
-    rows, cols = fwd.shape
-    shift = 1
-    while (1 << shift) < rows * cols:
-        shift += 1
-    mask = (1 << shift) - 1
-    dist = np.full((rows, cols), -1, dtype=np.int64)
-    tent = np.full((rows, cols), INF, dtype=np.int64)
-    heap = np.empty(1024, dtype=np.int64)
-    tent[sr, sc] = 0
-    n = cell_heap_push(heap, 0, sr * cols + sc)  # key = cost << shift | cell
-    floor = 0
-    while n > 0:
-        key, n = cell_heap_pop(heap, n)
-        cell = key & mask
-        d = key >> shift
-        r = cell // cols
-        c = cell % cols
-        if dist[r, c] >= 0 or d != tent[r, c]:
-            continue
-        dist[r, c] = d
-        floor = d
-        if r == gr and c == gc:
-            break
-        if n + 8 > heap.shape[0]:
-            heap = _grown(heap)
-        for k in range(8):
-            br = r + DY[k]
-            bc = c + DX[k]
-            if br < 0 or br >= rows or bc < 0 or bc >= cols or not fwd[br, bc] or dist[br, bc] >= 0:
-                continue
-            if k % 2 == 1:
-                if not (fwd[r, bc] and fwd[br, c]):
-                    continue
-                nd = d + cd[br, bc]
-            else:
-                nd = d + cs[br, bc]
-            if nd < tent[br, bc]:
-                tent[br, bc] = nd
-                n = cell_heap_push(heap, n, (nd << shift) | (br * cols + bc))
-    for r in range(rows):
-        ar = abs(r - sr)
-        for c in range(cols):
-            if dist[r, c] < 0:
-                ac = abs(c - sc)
-                dist[r, c] = max(floor, STRAIGHT * max(ar, ac) + (DIAGONAL - STRAIGHT) * min(ar, ac))
-    return dist
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _forward_cost(fwd: UInt8Array, cs: Int64Array, cd: Int64Array, r: int, c: int, h: int) -> int:
-    """Cost of the forward move out of (r, c, h), INF when the move is not allowed."""
-    rows, cols = fwd.shape
-    nr = r + DY[h]
-    nc = c + DX[h]
-    if nr < 0 or nr >= rows or nc < 0 or nc >= cols or not fwd[nr, nc]:
-        return INF
-    if h % 2 == 1:
-        if not (fwd[r, nc] and fwd[nr, c]):
-            return INF
-        return int(cd[nr, nc])
-    return int(cs[nr, nc])
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _lookahead(fwd: UInt8Array, turn: UInt8Array, cs: Int64Array, cd: Int64Array, turn_cost: int,
-               g: Int64Array, s: int) -> int:
-    """min over successors s' of c(s, s') + g[s'] (INF when none leads anywhere)."""
-    cols = fwd.shape[1]
-    h = s % 8
-    cell = s // 8
-    r = cell // cols
-    c = cell % cols
-    best = INF
-    step = _forward_cost(fwd, cs, cd, r, c, h)
-    if step < INF:
-        v = ((r + DY[h]) * cols + c + DX[h]) * 8 + h
-        if g[v] < INF:
-            best = step + g[v]
-    if turn[r, c]:
-        for dh in (1, 7):
-            v = cell * 8 + (h + dh) % 8
-            if g[v] < INF and turn_cost + g[v] < best:
-                best = turn_cost + g[v]
-    return best
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _less(k1: Int64Array, k2: Int64Array, ks: Int64Array, i: int, j: int) -> bool:
-    if k1[i] != k1[j]:
-        return bool(k1[i] < k1[j])
-    if k2[i] != k2[j]:
-        return bool(k2[i] < k2[j])
-    return bool(ks[i] < ks[j])
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _swap(k1: Int64Array, k2: Int64Array, ks: Int64Array, i: int, j: int) -> None:
-    k1[i], k1[j] = k1[j], k1[i]
-    k2[i], k2[j] = k2[j], k2[i]
-    ks[i], ks[j] = ks[j], ks[i]
-
-
-@njit(cache=True, nogil=True)
-def _sift_up(k1: Int64Array, k2: Int64Array, ks: Int64Array, i: int) -> None:
-    while i > 0:
-        p = (i - 1) >> 1
-        if _less(k1, k2, ks, i, p):
-            _swap(k1, k2, ks, i, p)
-            i = p
-        else:
-            break
-
-
-@njit(cache=True, nogil=True)
-def _sift_down(k1: Int64Array, k2: Int64Array, ks: Int64Array, n: int, i: int) -> None:
-    while True:
-        a = 2 * i + 1
-        if a >= n:
-            break
-        m = a
-        if a + 1 < n and _less(k1, k2, ks, a + 1, a):
-            m = a + 1
-        if _less(k1, k2, ks, m, i):
-            _swap(k1, k2, ks, i, m)
-            i = m
-        else:
-            break
-
-
-@njit(cache=True, nogil=True)
-def _pop_top(k1: Int64Array, k2: Int64Array, ks: Int64Array, n: int) -> int:
-    n -= 1
-    _swap(k1, k2, ks, 0, n)
-    _sift_down(k1, k2, ks, n, 0)
-    return n
-
-
-@njit(cache=True, nogil=True)
-def _grown(a: Int64Array) -> Int64Array:
-    b = np.empty(2 * a.shape[0], dtype=np.int64)
-    b[: a.shape[0]] = a
-    return b
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _update_vertex(g: Int64Array, rhs: Int64Array, qk1: Int64Array, qk2: Int64Array,
-                   hk1: Int64Array, hk2: Int64Array, hks: Int64Array, n: int, s: int,
-                   sr: int, sc: int, sh: int, dist: Int64Array, cols: int, turn_cost: int,
-                   table: Int64Array) -> int:
-    """Queue s with its key when it is inconsistent, else take it out; returns the heap size
-    (the caller guarantees room for one more entry)."""
-    if g[s] != rhs[s]:
-        m = min(g[s], rhs[s])
-        a = m + _heur(sr, sc, sh, s, cols, turn_cost, table, dist)
-        if qk1[s] == a and qk2[s] == m:
-            return n
-        qk1[s] = a
-        qk2[s] = m
-        hk1[n] = a
-        hk2[n] = m
-        hks[n] = s
-        _sift_up(hk1, hk2, hks, n)
-        return n + 1
-    qk1[s] = NOT_QUEUED
-    return n
-
-
-@njit(cache=True, nogil=True)
-def _clean_top(qk1: Int64Array, qk2: Int64Array, hk1: Int64Array, hk2: Int64Array,
-               hks: Int64Array, n: int) -> int:
-    """Drop stale entries from the top of the heap; returns the heap size."""
-    while n > 0:
-        s = hks[0]
-        if qk1[s] == hk1[0] and qk2[s] == hk2[0]:
-            break
-        n = _pop_top(hk1, hk2, hks, n)
-    return n
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _is_goal(s: int, cols: int, gr: int, gc: int, gh: int) -> bool:
-    cell = s // 8
-    return cell // cols == gr and cell % cols == gc and (gh < 0 or s % 8 == gh)
 
 
 @njit(cache=True, nogil=True)

@@ -1,0 +1,1 @@
+"""Algorithms kept only as benchmark peers of the product ones (never imported by the daemon)."""
