@@ -52,7 +52,8 @@ class Estimator:
     def __init__(self, config: Config) -> None:
         self.config = config
         self.arena = ArenaMap.from_config(config.arena)
-        self.ahrs_params = ahrs.AhrsParams.from_config(config.attitude, config.imu.data_interval_ms)
+        self.ahrs_params = ahrs.AhrsParams.from_config(config.attitude, config.imu.data_interval_ms,
+                                                     max_speed_m_s=config.rover.max_speed_m_s)
         self.ahrs_state: ahrs.AhrsState | None = None
         self.attitude: Attitude | None = None
         self.attitudes: deque[Attitude] = deque(maxlen=HISTORY)
@@ -221,7 +222,7 @@ class Estimator:
     def warm_up(self) -> None:
         """Load or compile every numba kernel the mission calls, so none compiles after READY."""
         from marted.perception.warm import warm_up as perception_warm_up
-        from marted.planning.planner import warm_up as planning_warm_up
+        from marted.planning.warm import warm_up as planning_warm_up
 
         planning_warm_up()
         perception_warm_up(self.config.perception, self.config.rover.lidar_height_m)

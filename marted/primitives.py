@@ -28,6 +28,7 @@ from marted.config import Config, state_path
 from marted.errors import DeviceError
 from marted.estimator import Estimator
 from marted.faults import FaultBoard, MissionFault
+from marted.io.calibration import write_calibration
 from marted.localization.matching import Fix
 from marted.localization.tracker import body_from_sensor
 from marted.messages import Attitude, ImuSample, LidarScan, Pose2D, Waypoint
@@ -36,6 +37,7 @@ from marted.perception.result import Detection, PerceptionError
 from marted.perception.sweep import ground_range_pitches
 from marted.planning.planner import PlanningError, PlanResult
 from marted.steps import DeviceSteps, Leg
+from marted.zeroing import run_zeroing
 
 log = structlog.get_logger(__name__)
 
@@ -55,6 +57,29 @@ def _lower_priority() -> None:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORK_NICE)
     except (AttributeError, OSError) as err:
         log.info("work_priority_unchanged", error=str(err))
+
+
+class _DaemonZeroingIo:
+    """The zeroing procedure's view of the running daemon: the attitude task's samples."""
+
+    def __init__(self, rover: Primitives) -> None:
+        self.rover = rover
+
+    async def collect(self, window_s: float) -> list[ImuSample]:
+        return await self.rover.collect_imu(window_s)
+
+    async def zero_device(self) -> None:
+        try:
+            await self.rover.steps.devices.imu.zero_gyro()
+        except DeviceError as err:
+            self.rover.set_fault("imu", str(err))
+            self.rover.check()
+
+    async def wait(self, duration_s: float) -> None:
+        await self.rover.wait(duration_s)
+
+    def now_s(self) -> float:
+        return self.rover.clock.now_s()
 
 
 class Primitives:
@@ -162,46 +187,20 @@ class Primitives:
     async def zero_gyro(self) -> zeroing.Calibration:
         """Zero the gyro and average gravity over the window (rover still), then (re)start the AHRS.
 
-        A stillness pre-check before the device zeroes, then the window; a rover that is not
-        still is waited for and tried again (``mission.zeroing_attempts``, ``zeroing_retry_s``);
-        when it never is, :class:`zeroing.ZeroingError` says why. A device error while zeroing
-        is a fault like any other.
+        The procedure of ``marted zero-gyro`` (:func:`marted.zeroing.run_zeroing`) on the samples
+        the attitude task reads: a stillness pre-check before the device zeroes, then the window;
+        a rover that is not still is waited for and tried again (``mission.zeroing_attempts``,
+        ``zeroing_retry_s``), then :class:`zeroing.ZeroingError` says why. A device error while
+        zeroing is a fault like any other. The yaw so far is kept: gravity says nothing of it.
         """
+        await self.stop_wheels(0.5)
+        self.check()
         m = self.config.mission
-        problem = ""
-        for attempt in range(m.zeroing_attempts):
-            if attempt:
-                log.warning("zeroing_retry", attempt=attempt + 1, reason=problem)
-                await self.wait(m.zeroing_retry_s)
-            await self.stop_wheels(0.5)
-            self.check()
-            pre = await self.collect_imu(zeroing.PRECHECK_S)
-            try:
-                problem = zeroing.precheck_problem(zeroing.window_stats(pre), self.config.attitude)
-            except zeroing.ZeroingError as err:  # too few valid samples (NaN, rejected)
-                problem = str(err)
-            if problem:
-                continue
-            try:
-                await self.steps.devices.imu.zero_gyro()
-            except DeviceError as err:
-                self.set_fault("imu", str(err))
-                self.check()
-            samples = await self.collect_imu(self.config.attitude.zeroing_window_s)
-            try:
-                cal = zeroing.calibrate(samples, self.config.attitude, self.clock.now_s(), device_zeroed=True)
-            except zeroing.RoverMoving as err:
-                problem = err.reason
-                continue
-            except zeroing.ZeroingError as err:
-                problem = str(err)
-                continue
-            break
-        else:
-            raise zeroing.ZeroingError(f"gyro zeroing failed {m.zeroing_attempts} times: {problem}")
-        self.core.start_attitude(cal, samples[-1].device_t_ms)
+        cal = await run_zeroing(_DaemonZeroingIo(self), self.config.attitude, attempts=m.zeroing_attempts,
+                                retry_s=m.zeroing_retry_s)
+        self.core.start_attitude(cal, cal.last_device_t_ms)
         try:
-            zeroing.write_calibration(state_path(self.config, self.config.attitude.calibration_path), cal)
+            write_calibration(state_path(self.config, self.config.attitude.calibration_path), cal)
         except OSError as err:
             log.warning("calibration_not_saved", error=str(err))
         log.info("gyro_zeroed", roll_deg=round(math.degrees(cal.roll_rad), 3),

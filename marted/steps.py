@@ -58,11 +58,10 @@ class DeviceSteps:
                  board: FaultBoard, metrics: Metrics, notifier: Notifier) -> None:
         self.config, self.devices, self.clock, self.core = config, devices, clock, core
         self.bus, self.board, self.metrics, self.notifier = bus, board, metrics, notifier
-        self.sass = sass.GimbalRateLimiter(sass.SassParams.from_config(config))
+        self.sass = sass.GimbalRateLimiter(sass.SassParams.from_config(config.gimbal, config.sass))
         self.gimbal_history = GimbalHistory()
-        r, t = config.rover, config.tasks
-        self.follow_params = FollowParams(r.max_speed_m_s, r.max_accel_m_s2, math.radians(r.max_turn_rate_dps),
-                                          r.track_m)
+        t = config.tasks
+        self.follow_params = FollowParams.from_config(config.rover)
         self.lidar_check_s = t.lidar_check_ms / 1000.0
         self.lidar_stall_s = t.lidar_stall_ms / 1000.0
         self.odometry_stale_s = t.odometry_stale_ms / 1000.0

@@ -1,22 +1,13 @@
 """Point clouds on disk: the PCL PCD format (v0.7, DATA ascii / binary / binary_compressed) and .npy.
 
 A PCD file is a text header (``VERSION FIELDS SIZE TYPE COUNT WIDTH HEIGHT VIEWPOINT POINTS
-DATA``, ``#`` comments allowed) followed by the data:
-
-* ``ascii``: one point a line, fields separated by spaces (``nan`` allowed);
-* ``binary``: the points packed row by row, little-endian, each field ``SIZE * COUNT`` bytes;
-* ``binary_compressed``: uint32 compressed size, uint32 raw size, then an LZF block whose
-  raw bytes hold the fields column by column (all x, then all y, ...).
-
-Only ``x y z`` are read back (as float64 metres); other fields (intensity, rgb, ...) are skipped.
-``VIEWPOINT tx ty tz qw qx qy qz`` is the sensor pose: :func:`read_cloud` returns its
-translation so a file can say where its sensor was. Bad files raise :class:`CloudFormatError`
-naming the file and the problem; nothing is guessed. Files are bounded (``MAX_CLOUD_BYTES``,
-``MAX_POINTS``) and must be regular files, so a device or a lying header cannot exhaust memory.
-
-LZF blocks are decoded by liblzf (``python-neo-lzf``). The header is parsed here, not by pypcd4:
-it skips unknown or repeated header lines, renames ``_`` fields at random, reads unbounded files
-and does not check POINTS against WIDTH x HEIGHT or the data's length, all errors here.
+DATA``) and the data: one point a line (``ascii``), packed rows (``binary``), or an LZF block of
+the fields column by column (``binary_compressed``, decoded by liblzf, ``python-neo-lzf``).
+Only ``x y z`` are read back (float64 metres); ``VIEWPOINT`` gives the sensor position. Bad
+files raise :class:`CloudFormatError` naming the file and the problem; nothing is guessed; files
+are bounded (``MAX_CLOUD_BYTES``, ``MAX_POINTS``) and must be regular files. The header is
+parsed here, not by pypcd4: it skips unknown or repeated header lines, renames ``_`` fields at
+random, reads unbounded files and does not check POINTS against WIDTH x HEIGHT or the data.
 """
 
 from __future__ import annotations
