@@ -11,9 +11,8 @@ and unknown. ``NAME_depth.pgm`` is a 16-bit P5 PGM of depths in mm, 0 for none. 
 
 Pillow writes the PGMs. They are read here, not by Pillow, which ignores bytes after the data
 (one corrupt header digit shifts the map), clamps values above maxval and rescales any other
-maxval than 255 or 65535 (depths in mm would change): all errors here, as are unknown YAML keys
-and images that are not bounded regular files beside the YAML. Nothing is written unless the
-whole grid is valid; files are replaced atomically. Problems raise :class:`GridFormatError`.
+maxval than 255 or 65535 (depths in mm would change): all errors here (:class:`GridFormatError`),
+as are unknown YAML keys and images that are not bounded regular files beside the YAML.
 """
 
 from __future__ import annotations

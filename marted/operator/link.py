@@ -1,23 +1,13 @@
 """The rover side of the operator link: an asyncio UDP endpoint.
 
-Why UDP: every command and every telemetry report is one self-contained, authenticated
-datagram, so there is no connection to lose or keep alive over the arena's radio (a TCP link
-would have to reconnect before an e-stop could get through); a datagram costs 28 header bytes
-on the wire against TCP's 40 plus acknowledgements, and the competition deducts points for
-every byte. Reliability comes from the client: it resends a command (with a new counter) until
-the ACK arrives, and answers a CHALLENGE (rover restarted, session unknown) by resending at once
-in the session it opens: one extra round trip.
-
-Commands are handed to the daemon's callback the moment the datagram is read, on the event
-loop thread and without queueing, so an e-stop reaches the callback before anything else runs;
-the callback decides the effect (e-stop is accepted in every state) and must return quickly.
-Telemetry goes to the address of the last authenticated command, every
-``operator.telemetry_period_ms``. Every byte sent (IP and UDP headers included) counts against
-``operator.budget_bytes_per_min`` over a sliding minute; telemetry leaves room for a few acks,
-and what would exceed the budget is not sent (and counted).
-
-Rejected datagrams (unauthenticated, malformed, truncated, garbage, wrong key, unknown session,
-replayed) are counted by reason and logged at most once a second per reason; they never stop
+UDP: each command and telemetry report is one self-contained authenticated datagram, so there
+is no connection to lose over the arena's radio before an e-stop, and every byte counts in the
+competition. The client resends until the ACK comes, and answers a CHALLENGE (rover restarted)
+by resending at once in the session it opens. Commands reach the daemon's callback the moment
+the datagram is read, on the loop thread without queueing (an e-stop before anything else).
+Telemetry goes to the last authenticated sender every ``operator.telemetry_period_ms``; every
+byte sent counts against ``operator.budget_bytes_per_min`` over a sliding minute. Rejected
+datagrams are counted by reason and logged at most once a second per reason; they never stop
 the link. Sessions live in memory: nothing is stored, no wall clock is read.
 """
 

@@ -12,9 +12,8 @@ Every frame is one UDP datagram (big-endian)::
 * Counters start at 1 in each session and only increase, per sender; sessions live in memory
   only, so a restarted rover knows none of the frames captured before. No clock is compared.
 * ``tag`` is HMAC-SHA256 over everything before it truncated to 128 bits (RFC 2104 section 5);
-  the kind byte is covered, so no frame can be replayed as another kind. Sizes: HELLO 36,
-  CHALLENGE 41, COMMAND 29, ACK 34, TELEMETRY 43 bytes (+28 for IPv4 and UDP on the wire).
-Anything that does not parse and authenticate raises :class:`FrameRejected` with a ``reason``.
+  the kind byte is covered, so no frame can be replayed as another kind. Anything that does
+  not parse and authenticate raises :class:`FrameRejected` with a ``reason``.
 """
 
 from __future__ import annotations
