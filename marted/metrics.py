@@ -19,5 +19,6 @@ class Metrics:
     sweeps: int = 0
     plans: int = 0
     replans: int = 0
+    driven_m: float = 0.0  # the tracked pose's displacement over every leg, summed
     planned_paths: list[list[tuple[float, float]]] = field(default_factory=list)
     faults_seen: list[tuple[float, str, str]] = field(default_factory=list)

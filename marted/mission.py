@@ -37,6 +37,8 @@ class MissionResult:
     states: list[tuple[float, str]] = field(default_factory=list)
     safe_stops: list[tuple[float, str]] = field(default_factory=list)
     recoveries: int = 0
+    # Each cycle done: (start_s, end_s, route_m), times from the mission's start.
+    cycle_log: list[tuple[float, float, float]] = field(default_factory=list)
     # An error the mission did not expect ended it (a defect): the service exits non-zero.
     failed: bool = False
 
@@ -134,7 +136,7 @@ class Mission:
         await self._guarded(self._start)
         cycle_s = None
         while True:
-            c0 = self.elapsed_s()
+            c0, route0_m = self.elapsed_s(), self.d.driven_m
             needed = (cycle_s if cycle_s is not None else 0.0) + self.cfg.mission.return_reserve_s
             if self.result.cycles > 0 and self.remaining_s() < needed:
                 self.result.ended = f"time budget: {self.remaining_s():.0f} s left, a cycle takes {cycle_s:.0f} s"
@@ -148,6 +150,7 @@ class Mission:
             self.result.cycles += 1
             self.result.regolith_kg += self.cfg.rover.load_kg
             cycle_s = self.elapsed_s() - c0
+            self.result.cycle_log.append((c0, self.elapsed_s(), self.d.driven_m - route0_m))
             log.info("cycle_done", cycles=self.result.cycles, cycle_s=round(cycle_s, 1),
                      elapsed_s=round(self.elapsed_s(), 1))
             if self.remaining_s() <= 0:

@@ -120,6 +120,11 @@ class Primitives:
         return self.core.tracker.state is not None
 
     @property
+    def driven_m(self) -> float:
+        """How far the rover has driven over its legs so far (tracked pose, straight per leg)."""
+        return self.metrics.driven_m
+
+    @property
     def attitude(self) -> Attitude | None:
         return self.core.attitude
 
@@ -354,6 +359,7 @@ class Primitives:
         """
         leg = Leg(start_xy, goal_xy, final_yaw_rad, turning=not reverse, reverse=reverse)
         self.steps.leg = leg
+        before = self.core.pose()
         try:
             try:
                 await within(leg.done.wait(), timeout_s)
@@ -363,6 +369,9 @@ class Primitives:
         finally:
             if self.steps.leg is leg:
                 self.steps.leg = None
+            after = self.core.pose()
+            if before is not None and after is not None:
+                self.metrics.driven_m += math.hypot(after.x_m - before.x_m, after.y_m - before.y_m)
 
     async def turn_to(self, yaw_rad: float) -> None:
         pose = self.core.pose()

@@ -26,6 +26,7 @@ from marted.bus import Bus
 from marted.clock import LoopClock
 from marted.config import Config
 from marted.daemon import Daemon
+from marted.efficiency import cycle_bound_s, state_times_s
 from marted.hal import open_devices
 from marted.io import record_bus
 from marted.io.grid import write_grid
@@ -62,6 +63,20 @@ class _TruthScores:
         if e.pose_after is not None:
             tr = self.rig.truth()
             self.track_errors_m.append(math.hypot(e.pose_after.x_m - tr.x_m, e.pose_after.y_m - tr.y_m))
+
+
+def _efficiency(config: Config, result: MissionResult) -> dict[str, Any]:
+    """The cycles against their lower bound (:mod:`marted.efficiency`) and time per state."""
+    bounds = [cycle_bound_s(route_m, config) for _, _, route_m in result.cycle_log]
+    actual = [end - start for start, end, _ in result.cycle_log]
+    return {
+        "cycle_s": [round(a, 1) for a in actual],
+        "cycle_bound_s": [round(b, 1) for b in bounds],
+        "cycle_route_m": [round(r, 2) for _, _, r in result.cycle_log],
+        "efficiency": round(sum(bounds) / sum(actual), 3) if actual else math.nan,
+        "cycle_efficiency": [round(b / a, 3) for b, a in zip(bounds, actual, strict=True)],
+        "state_time_s": {k: round(v, 1) for k, v in sorted(state_times_s(result.states, result.mission_s).items())},
+    }
 
 
 def _true_scan_tilt_deg(rig: SimRig, t_s: float) -> float:
@@ -195,6 +210,7 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         "max_tracking_error_m": round(max(scores.track_errors_m, default=math.nan), 4),
         "max_scan_tilt_deg": round(max(tilts, default=math.nan), 3),
         "p99_scan_tilt_deg": round(float(np.percentile(tilts, 99)) if tilts else math.nan, 3),
+        **_efficiency(config, result),
         "fixes": m.fixes,
         "fixes_rejected": m.fixes_rejected,
         "sweeps": m.sweeps,
