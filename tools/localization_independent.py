@@ -28,8 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import independent_scans as gen
 
 from marted.config import Config
-from marted.localization import Localizer
-from marted.localization.matching import PosePrior
+from marted.localization import Fix, Localizer, PosePrior
 
 WRONG_M = 0.25
 WRONG_DEG = 5.0
@@ -64,8 +63,6 @@ def scan_for_seed(seed: int, lidar_forward_m: float = 0.35) -> tuple[gen.Scene, 
 
 
 def _judge(seed: int, mode: str, fix: object, truth: tuple[float, float, float], elapsed_ms: float) -> Trial:
-    from marted.localization.matching import Fix
-
     assert isinstance(fix, Fix)
     if not fix.ok:
         return Trial(seed, mode, False, fix.reason, fix.confidence, math.inf, math.inf, elapsed_ms)
@@ -76,7 +73,7 @@ def _judge(seed: int, mode: str, fix: object, truth: tuple[float, float, float],
 
 def run(seeds: range, config: Config | None = None) -> list[Trial]:
     cfg = config or Config()
-    loc = Localizer(cfg)
+    loc = Localizer(cfg.rover, cfg.arena, cfg.localization)
     loc.warm_up()
     trials: list[Trial] = []
     for seed in seeds:

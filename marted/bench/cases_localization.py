@@ -18,7 +18,7 @@ import numpy as np
 
 from marted.bench import BenchCase
 from marted.config import Config
-from marted.localization.matching import Fix, Localizer
+from marted.localization import Fix, Localizer
 from marted.messages import FloatArray
 
 PILLAR = {"x_min_m": 5.10, "x_max_m": 5.40, "y_min_m": 0.06, "y_max_m": 0.36, "height_m": 1.0}
@@ -77,7 +77,7 @@ class Scene:
 
         self.config = config
         self.world = World.flat(config)
-        self.localizer = Localizer(config)
+        self.localizer = Localizer(config.rover, config.arena, config.localization)
 
     def sensor_truth(self, body: FloatArray) -> tuple[float, float, float]:
         f = self.config.rover.lidar_forward_m

@@ -57,11 +57,11 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from marted.localization.matching import Fix, Localizer, PosePrior
-    from marted.localization.scan_io import ScanFileError, read_scan_csv
+    from marted.io.scans import ScanFileError, read_scan_csv
+    from marted.localization import Fix, Localizer, PosePrior
 
     config = config_from_args(args)
-    localizer = Localizer(config)
+    localizer = Localizer(config.rover, config.arena, config.localization)
     localizer.warm_up()  # so elapsed_ms times the localization, not loading compiled kernels
     hint = None if args.yaw_hint is None else math.radians(args.yaw_hint)
     prior = None

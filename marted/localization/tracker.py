@@ -24,18 +24,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from marted.config import Config, LocalizationConfig
-from marted.localization.matching import Fix, PosePrior
+from marted.config import LocalizationConfig, RoverConfig
+from marted.geometry import wrap_pi
+from marted.localization.result import Fix, PosePrior
 from marted.messages import Attitude, FloatArray, Pose2D, WheelOdometry
 
 _DT_MAX_S = 1.0  # a late odometry sample never feeds a longer step to the drift model
 _ODOMETRY_SLACK_M = 0.02  # wheel travel allowed beyond twice the top speed (quantization, jitter)
 _H_FIX = np.hstack([np.eye(3), np.zeros((3, 1))])
 _H_YAW = np.array([[0.0, 0.0, 1.0, 1.0]])
-
-
-def wrap_rad(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,7 +77,7 @@ def initial_state(fix: Fix, t_s: float, cfg: LocalizationConfig, lidar_forward_m
     P[:3, :3] = R
     sigma_b = math.radians(cfg.ahrs_offset_sigma_deg)
     if ahrs_yaw_rad is not None and math.isfinite(ahrs_yaw_rad):
-        mean[3] = wrap_rad(ahrs_yaw_rad - z[2])
+        mean[3] = wrap_pi(ahrs_yaw_rad - z[2])
         # The offset inherits the fix's yaw error (fully correlated) plus the AHRS noise.
         P[3, 3] = R[2, 2] + math.radians(cfg.ahrs_yaw_sigma_deg) ** 2
         P[3, :3] = P[:3, 3] = -R[2, :3]
@@ -100,7 +97,7 @@ def predict(state: TrackState, ds_m: float, dyaw_rad: float, t_s: float, cfg: Lo
     x, y, yaw, b = state.mean
     mid = yaw + 0.5 * dyaw_rad  # midpoint heading of the arc
     c, s = math.cos(mid), math.sin(mid)
-    mean = np.array([x + ds_m * c, y + ds_m * s, wrap_rad(yaw + dyaw_rad), b])
+    mean = np.array([x + ds_m * c, y + ds_m * s, wrap_pi(yaw + dyaw_rad), b])
     F = np.eye(4)
     F[0, 2] = -ds_m * s
     F[1, 2] = ds_m * c
@@ -122,8 +119,8 @@ def _update(state: TrackState, nu: FloatArray, H: FloatArray, R: FloatArray) -> 
     S = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S)
     mean = state.mean + K @ nu
-    mean[2] = wrap_rad(float(mean[2]))
-    mean[3] = wrap_rad(float(mean[3]))
+    mean[2] = wrap_pi(float(mean[2]))
+    mean[3] = wrap_pi(float(mean[3]))
     IKH = np.eye(4) - K @ H
     cov = IKH @ P @ IKH.T + K @ R @ K.T  # Joseph form keeps P symmetric positive
     return TrackState(state.t_s, mean, 0.5 * (cov + cov.T), state.rejected_streak, state.last_rejected)
@@ -133,7 +130,7 @@ def update_ahrs_yaw(state: TrackState, ahrs_yaw_rad: float, cfg: LocalizationCon
     """Apply one AHRS yaw (the arena-frame yaw the AHRS reports); non-finite input is ignored."""
     if not math.isfinite(ahrs_yaw_rad):
         return state
-    nu = np.array([wrap_rad(ahrs_yaw_rad - float(state.mean[2] + state.mean[3]))])
+    nu = np.array([wrap_pi(ahrs_yaw_rad - float(state.mean[2] + state.mean[3]))])
     R = np.array([[math.radians(cfg.ahrs_yaw_sigma_deg) ** 2]])
     return _update(state, nu, _H_YAW, R)
 
@@ -145,7 +142,7 @@ def update_fix(state: TrackState, fix: Fix, cfg: LocalizationConfig,
         return state, FixDecision(False, False, math.nan, f"no fix: {fix.reason}")
     z, R = body_from_sensor(fix, lidar_forward_m)
     nu = z - state.mean[:3]
-    nu[2] = wrap_rad(float(nu[2]))
+    nu[2] = wrap_pi(float(nu[2]))
     S = _H_FIX @ state.cov @ _H_FIX.T + R
     d2 = float(nu @ np.linalg.solve(S, nu))
     if d2 <= cfg.gate_chi2:
@@ -174,11 +171,11 @@ def update_fix(state: TrackState, fix: Fix, cfg: LocalizationConfig,
 class PoseTracker:
     """Keeps the latest :class:`TrackState` and odometry sample; feeds the pure step functions."""
 
-    def __init__(self, config: Config) -> None:
-        self.cfg = config.localization
-        self.lidar_forward_m = config.rover.lidar_forward_m
-        self.track_m = config.rover.track_m
-        self.max_speed_m_s = config.rover.max_speed_m_s
+    def __init__(self, rover: RoverConfig, localization: LocalizationConfig) -> None:
+        self.cfg = localization
+        self.lidar_forward_m = rover.lidar_forward_m
+        self.track_m = rover.track_m
+        self.max_speed_m_s = rover.max_speed_m_s
         self.state: TrackState | None = None
         self._odom: WheelOdometry | None = None
         self._ahrs_yaw_rad: float | None = None
@@ -217,7 +214,7 @@ class PoseTracker:
             self.ignored_inputs += 1
             return False
         if ahrs_yaw_rad is not None and prev_yaw is not None:
-            dyaw, frac = wrap_rad(ahrs_yaw_rad - prev_yaw), self.cfg.gyro_yaw_sigma_frac
+            dyaw, frac = wrap_pi(ahrs_yaw_rad - prev_yaw), self.cfg.gyro_yaw_sigma_frac
         else:
             dyaw, frac = (dr - dl) / self.track_m, None
         self.state = predict(self.state, 0.5 * (dl + dr), dyaw, odom.t_s, self.cfg, frac)

@@ -26,7 +26,7 @@ from marted.config import Config, ConfigError, load, parse
 from marted.io.grid import GridFormatError, parse_pgm, read_grid, write_grid
 from marted.io.pcd import CloudFormatError, read_cloud, write_pcd
 from marted.io.recorder import Recording, RecordingFileError, read_recording
-from marted.localization.scan_io import ScanFileError, parse_scan_csv
+from marted.io.scans import ScanFileError, parse_scan_csv
 from marted.messages import Cell, OccupancyGrid
 
 # A few hundred cases a parser in CI; MARTED_FUZZ_CASES=5000 for a deeper run.

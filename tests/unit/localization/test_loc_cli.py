@@ -12,7 +12,8 @@ import pytest
 
 from marted.bench.cases_localization import Scene, campaign_config
 from marted.cli import main
-from marted.localization.scan_io import ScanFileError, format_scan_csv, parse_scan_csv, utm_angles_rad
+from marted.geometry import lidar_step_angles_rad
+from marted.io.scans import ScanFileError, format_scan_csv, parse_scan_csv
 
 ScanFiles = tuple[Path, Path, tuple[float, float, float]]
 BODY = np.array([1.0, 2.0, math.pi / 2])  # in the start zone, facing the left wall
@@ -109,7 +110,7 @@ def test_one_column_no_return_markers() -> None:
     assert np.isnan(data.ranges_m[:4]).all() and (data.ranges_m[4:] == 2.5).all()
     assert data.angles_rad[0] == pytest.approx(math.radians(-135.0))
     assert data.angles_rad[540] == 0.0 and data.angles_rad[1080] == pytest.approx(math.radians(135.0))
-    np.testing.assert_array_equal(data.angles_rad, utm_angles_rad())
+    np.testing.assert_array_equal(data.angles_rad, lidar_step_angles_rad())
 
 
 def test_header_and_comments_are_skipped() -> None:

@@ -9,9 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marted.config import Config
-from marted.localization import Localizer
-from marted.localization.matching import PosePrior
+from marted.config import ArenaConfig, Config, LocalizationConfig, RoverConfig
+from marted.localization import Localizer, PosePrior
 from marted.messages import LidarScan, RangeCode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "tools"))
@@ -19,9 +18,13 @@ import independent_scans as gen
 import localization_independent as campaign
 
 
+def _sections(config: Config) -> tuple[RoverConfig, ArenaConfig, LocalizationConfig]:
+    return config.rover, config.arena, config.localization
+
+
 @pytest.fixture(scope="module")
 def localizer() -> Localizer:
-    return Localizer(Config())
+    return Localizer(*_sections(Config()))
 
 
 def _failing_case_scan(seed: int = 1) -> tuple[np.ndarray, tuple[float, float, float]]:
@@ -49,7 +52,8 @@ def test_a_known_opening_from_the_config_is_expected(localizer: Localizer) -> No
     scene, (x, y, yaw) = gen.failing_case_scene()
     ranges = gen.simulate(scene, x, y, yaw, np.random.default_rng(7))
     u0, u1 = scene.notes["openings"]["far"][0]  # type: ignore[index]
-    known = Localizer(Config().with_updates(arena={"openings": [{"wall": "far", "from_m": u0, "to_m": u1}]}))
+    opening = {"wall": "far", "from_m": u0, "to_m": u1}
+    known = Localizer(*_sections(Config().with_updates(arena={"openings": [opening]})))
     a = localizer.fix(gen.ANGLES_RAD, ranges, yaw_hint_rad=yaw)
     b = known.fix(gen.ANGLES_RAD, ranges, yaw_hint_rad=yaw)
     assert a.ok and b.ok
@@ -78,7 +82,7 @@ def test_every_answer_carries_a_confidence(localizer: Localizer) -> None:
     fix = localizer.fix(gen.ANGLES_RAD, ranges)  # no hint: the 180 deg twin is as good
     assert not fix.ok and fix.reason.startswith("ambiguous")
     assert 0.0 <= fix.confidence < 0.5
-    strict = Localizer(Config().with_updates(localization={"min_fix_confidence": 1.0}))
+    strict = Localizer(*_sections(Config().with_updates(localization={"min_fix_confidence": 1.0})))
     hinted = strict.fix(gen.ANGLES_RAD, ranges, yaw_hint_rad=yaw)
     assert hinted.ok == (hinted.confidence >= 1.0)
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from marted.config import LocalizationConfig
+from marted.geometry import lidar_step_angles_rad
 from marted.localization.lines import extract_lines, scan_points
-from marted.localization.scan_io import utm_angles_rad
 
 CFG = LocalizationConfig()
 
@@ -36,7 +36,7 @@ def room(cx: float, cy: float, L: float = 7.38, W: float = 3.78) -> list[tuple[f
 
 
 def test_rectangle_gives_one_line_per_visible_wall_with_exact_geometry() -> None:
-    angles = utm_angles_rad()
+    angles = lidar_step_angles_rad()
     ranges = cast(room(2.0, 1.5), angles)
     lines = extract_lines(scan_points(angles, ranges, CFG), CFG)
     # From (2.0, 1.5) facing +x the sensor sees the right, far and left walls fully and the
@@ -53,7 +53,7 @@ def test_rectangle_gives_one_line_per_visible_wall_with_exact_geometry() -> None
 
 def test_noisy_wall_is_refitted_by_total_least_squares() -> None:
     rng = np.random.default_rng(1)
-    angles = utm_angles_rad()
+    angles = lidar_step_angles_rad()
     # One oblique wall: normal at 30 deg, 2.5 m away.
     n = np.array([math.cos(math.radians(30)), math.sin(math.radians(30))])
     p0 = 2.5 * n
@@ -70,7 +70,7 @@ def test_noisy_wall_is_refitted_by_total_least_squares() -> None:
 
 
 def test_invalid_returns_break_segments_and_collinear_pieces_merge_again() -> None:
-    angles = utm_angles_rad()
+    angles = lidar_step_angles_rad()
     ranges = cast(room(2.0, 1.5), angles)
     # A dropout in the middle of the far wall (step 540 looks straight at it).
     ranges[530:540] = np.nan
@@ -83,7 +83,7 @@ def test_invalid_returns_break_segments_and_collinear_pieces_merge_again() -> No
 
 
 def test_a_pillar_face_is_its_own_line_and_splits_the_wall() -> None:
-    angles = utm_angles_rad()
+    angles = lidar_step_angles_rad()
     walls = room(2.0, 1.5)
     # A 0.3 m box standing 0.3 m in front of the far wall, straight ahead.
     bx0, bx1, by0, by1 = 5.08 - 0.3, 5.08, -0.15, 0.15
@@ -97,7 +97,7 @@ def test_a_pillar_face_is_its_own_line_and_splits_the_wall() -> None:
 
 
 def test_short_pieces_are_dropped() -> None:
-    angles = utm_angles_rad()
+    angles = lidar_step_angles_rad()
     ranges = cast(room(2.0, 1.5), angles)
     keep = np.zeros(ranges.shape, bool)
     keep[600:608] = True  # 8 returns: fewer than min_segment_points
@@ -106,7 +106,7 @@ def test_short_pieces_are_dropped() -> None:
 
 
 def test_out_of_range_and_nan_returns_are_not_points() -> None:
-    angles = utm_angles_rad()
+    angles = lidar_step_angles_rad()
     ranges = cast(room(2.0, 1.5), angles)
     ranges[:100] = 50.0  # beyond max_range_m
     ranges[100:200] = 0.05  # below min_range_m

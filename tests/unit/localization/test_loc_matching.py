@@ -162,7 +162,8 @@ def test_scan_message_input_uses_the_codes(scene: Scene) -> None:
 
 @pytest.fixture(scope="module")
 def localizer() -> Localizer:
-    return Localizer(Config())
+    c = Config()
+    return Localizer(c.rover, c.arena, c.localization)
 
 
 def _angles(n: int = 1081) -> np.ndarray:

@@ -10,8 +10,9 @@ import pytest
 
 from marted.bench.cases_localization import Scene, campaign_config
 from marted.config import Config
+from marted.geometry import wrap_pi
 from marted.localization import Fix, PoseTracker
-from marted.localization.tracker import initial_state, predict, update_ahrs_yaw, update_fix, wrap_rad
+from marted.localization.tracker import initial_state, predict, update_ahrs_yaw, update_fix
 from marted.messages import Attitude, WheelOdometry
 
 CONFIG = Config()
@@ -42,7 +43,7 @@ class Drive:
         mid = self.yaw + 0.5 * w * dt
         self.x += v * dt * math.cos(mid)
         self.y += v * dt * math.sin(mid)
-        self.yaw = wrap_rad(self.yaw + w * dt)
+        self.yaw = wrap_pi(self.yaw + w * dt)
         self.t += dt
         ds = v * dt * (1 + self.slip) * (1 + 0.01 * self.rng.standard_normal())
         dd = w * dt * self.skid * TRACK / 2
@@ -54,7 +55,7 @@ class Drive:
 def pose_error(tr: PoseTracker, d: Drive) -> tuple[float, float]:
     p = tr.pose()
     assert p is not None
-    return math.hypot(p.x_m - d.x, p.y_m - d.y), abs(wrap_rad(p.yaw_rad - d.yaw))
+    return math.hypot(p.x_m - d.x, p.y_m - d.y), abs(wrap_pi(p.yaw_rad - d.yaw))
 
 
 def test_closed_loop_with_real_fixes_from_simulated_scans() -> None:
@@ -64,7 +65,7 @@ def test_closed_loop_with_real_fixes_from_simulated_scans() -> None:
     scene = Scene(config)
     rng = np.random.default_rng(44)
     d = Drive(1.0, 1.0, 0.0, rng)
-    tr = PoseTracker(config)
+    tr = PoseTracker(config.rover, config.localization)
     angles, ranges = scene.scan(np.array([d.x, d.y, d.yaw]), rng)
     first = scene.localizer.fix(angles, ranges, initial=True)
     assert tr.on_fix(first, 0.0).accepted
@@ -81,7 +82,7 @@ def test_closed_loop_with_real_fixes_from_simulated_scans() -> None:
         tr.on_odometry(d.step(v, w, 0.05))
         offset += math.radians(0.01) * math.sqrt(0.05) * rng.standard_normal()
         ahrs = d.yaw + offset + math.radians(0.2) * rng.standard_normal()
-        tr.on_attitude(Attitude(t, 0.0, 0.0, wrap_rad(ahrs)))
+        tr.on_attitude(Attitude(t, 0.0, 0.0, wrap_pi(ahrs)))
         if k % 10 == 0:
             hint = tr.yaw_hint_rad()
             angles, ranges = scene.scan(np.array([d.x, d.y, d.yaw]), rng)
@@ -95,7 +96,7 @@ def test_closed_loop_with_real_fixes_from_simulated_scans() -> None:
     assert math.degrees(max(yaw_err)) < 0.2
     assert tr.state is not None
     # The AHRS offset against the arena became observable through the fixes.
-    assert abs(math.degrees(wrap_rad(float(tr.state.mean[3]) - offset))) < 0.3
+    assert abs(math.degrees(wrap_pi(float(tr.state.mean[3]) - offset))) < 0.3
 
 
 def test_dead_reckoning_error_stays_inside_the_growing_covariance() -> None:
@@ -106,7 +107,7 @@ def test_dead_reckoning_error_stays_inside_the_growing_covariance() -> None:
     for _ in range(runs):
         d = Drive(1.0, 1.9, 0.0, rng)
         d.slip = 0.03 * rng.standard_normal()  # slip differs from run to run
-        tr = PoseTracker(CONFIG)
+        tr = PoseTracker(CONFIG.rover, CONFIG.localization)
         tr.on_fix(sensor_fix(d.x, d.y, d.yaw), 0.0)
         tr.on_odometry(WheelOdometry(0.0, 0.0, 0.0, 0.0, 0.0))
         for k in range(1, 201):  # 10 s at 0.3 m/s, no fixes; AHRS yaw keeps the heading
@@ -163,12 +164,12 @@ def test_accepted_fix_shrinks_the_covariance_toward_the_fix() -> None:
 def test_ahrs_yaw_update_wraps_and_ignores_nan() -> None:
     st = initial_state(sensor_fix(2.0, 1.5, math.pi - 0.01), 0.0, CFG, F, ahrs_yaw_rad=math.pi - 0.01)
     st2 = update_ahrs_yaw(st, -math.pi + 0.01, CFG)  # 0.02 rad across the wrap, not 2 pi
-    assert abs(wrap_rad(float(st2.mean[2]) - math.pi)) < 0.02
+    assert abs(wrap_pi(float(st2.mean[2]) - math.pi)) < 0.02
     assert update_ahrs_yaw(st, math.nan, CFG) is st
 
 
 def test_bad_inputs_are_ignored_not_raised() -> None:
-    tr = PoseTracker(CONFIG)
+    tr = PoseTracker(CONFIG.rover, CONFIG.localization)
     assert tr.pose() is None and tr.yaw_hint_rad() is None
     dec = tr.on_fix(Fix.failed("no valid returns"), 0.0)
     assert not dec.accepted and dec.reason == "no fix: no valid returns"
@@ -190,7 +191,7 @@ def test_bad_inputs_are_ignored_not_raised() -> None:
 
 
 def test_ahrs_offset_starts_from_the_latest_ahrs_yaw() -> None:
-    tr = PoseTracker(CONFIG)
+    tr = PoseTracker(CONFIG.rover, CONFIG.localization)
     assert tr.on_attitude(Attitude(0.0, 0.0, 0.0, 0.3 + math.radians(4.0)))  # before the first fix
     tr.on_fix(sensor_fix(2.0, 1.5, 0.3), 0.0)
     assert tr.state is not None
@@ -198,7 +199,7 @@ def test_ahrs_offset_starts_from_the_latest_ahrs_yaw() -> None:
 
 
 def test_sensor_prior_is_the_tracked_sensor_pose_with_its_sigma() -> None:
-    tr = PoseTracker(Config())
+    tr = PoseTracker(Config().rover, Config().localization)
     assert tr.sensor_prior() is None
     tr.on_fix(sensor_fix(2.0, 1.5, 0.3), 0.0)
     # Right after a fix the prior's sigma is the floor (ten fix floors), not the fix's 3 mm.

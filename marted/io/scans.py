@@ -19,11 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from marted.errors import BadInput
+from marted.geometry import LIDAR_STEPS, lidar_step_angles_rad
 from marted.messages import FloatArray
-
-UTM_STEPS = 1081
-UTM_FRONT_STEP = 540
-UTM_INCREMENT_RAD = 2.0 * math.pi / 1440.0
 
 
 class ScanFileError(BadInput):
@@ -40,11 +37,6 @@ class ScanData:
 
     angles_rad: FloatArray
     ranges_m: FloatArray
-
-
-def utm_angles_rad(steps: int = UTM_STEPS) -> FloatArray:
-    """Angles of UTM-30LX steps 0..steps-1: ``(i - 540) * 2 pi / 1440``."""
-    return (np.arange(steps, dtype=np.float64) - UTM_FRONT_STEP) * UTM_INCREMENT_RAD
 
 
 def _number(cell: str, source: str, line_no: int, what: str) -> float:
@@ -83,11 +75,11 @@ def parse_scan_csv(text: str, source: str = "<text>") -> ScanData:
         if len(cells) != width:
             raise ScanFileError(source, f"line {line_no}: {len(cells)} fields, expected {width} like the first row")
     if width == 1:
-        if len(rows) != UTM_STEPS:
+        if len(rows) != LIDAR_STEPS:
             raise ScanFileError(source, f"wrong length: {len(rows)} ranges, a one-column scan needs "
-                                        f"{UTM_STEPS} (UTM-30LX steps 0..1080)")
+                                        f"{LIDAR_STEPS} (UTM-30LX steps 0..1080)")
         ranges = np.array([_range(cells[0], source, n) for n, cells in rows])
-        return ScanData(utm_angles_rad(), ranges)
+        return ScanData(lidar_step_angles_rad(), ranges)
     if width == 2:
         angles = np.empty(len(rows))
         ranges = np.empty(len(rows))
