@@ -15,7 +15,22 @@ from __future__ import annotations
 import numpy as np
 
 from marted.localization._jit import njit
-from marted.localization.table import FAR, LEFT, RIGHT, START
+from marted.localization.lines import COUNT, FIRST, LAST, X0_M, X1_M, Y0_M, Y1_M
+from marted.localization.table import (
+    C_COLUMNS,
+    C_COV,
+    C_SCORE,
+    C_TX,
+    C_TY,
+    C_YAW,
+    FAR,
+    LEFT,
+    RIGHT,
+    SAME_POSE_M,
+    SAME_POSE_RAD,
+    START,
+    wrap,
+)
 from marted.messages import FloatArray
 
 # In beams: each wall's returns count up to _WALL_SUPPORT_BEAMS, every return on a wall
@@ -36,14 +51,51 @@ PAST_CORNER_COST = 1.0
 _OPENING_MERGE_M = 0.5
 # Columns of the consistency row.
 (K_HIT, K_SHORT, K_BEYOND, K_KNOWN_OPEN, K_OPENINGS, K_OPENING_COST, K_OPENING_WIDTH_M, K_SHORT_COST,
- K_PAST_CORNER, K_EVIDENCE) = range(10)
-K_COLUMNS = 10
+ K_PAST_CORNER, K_OVERHANG, K_EVIDENCE) = range(11)
+K_COLUMNS = 11
+
+
+@njit
+def overhang(px: FloatArray, py: FloatArray, lines: FloatArray, yaw: float, tx: float, ty: float, L: float,
+             W: float, tol: float, min_points: int) -> float:
+    """Returns on extracted lines that the candidate lays along a wall and that run on past its end.
+
+    A wall of the map ends at its corners: a line of the scan lying on a wall's line with at
+    least ``min_points`` of its returns (a line's worth) on that line beyond the corner is a longer wall than
+    the candidate's, so the candidate cannot explain that line (it matched the wall at the wrong
+    place along it) and every return of the line counts against it.
+    """
+    c = np.cos(yaw)
+    s = np.sin(yaw)
+    total = 0.0
+    for k in range(lines.shape[0]):
+        ax = c * lines[k, X0_M] - s * lines[k, Y0_M] + tx
+        ay = s * lines[k, X0_M] + c * lines[k, Y0_M] + ty
+        bx = c * lines[k, X1_M] - s * lines[k, Y1_M] + tx
+        by = s * lines[k, X1_M] + c * lines[k, Y1_M] + ty
+        if max(abs(ax), abs(bx)) < tol or max(abs(L - ax), abs(L - bx)) < tol:
+            along_x, end = False, W  # on an end wall: runs along y
+        elif max(abs(ay), abs(by)) < tol or max(abs(W - ay), abs(W - by)) < tol:
+            along_x, end = True, L
+        else:
+            continue
+        past = 0
+        for i in range(int(lines[k, FIRST]), int(lines[k, LAST]) + 1):
+            qx = c * px[i] - s * py[i] + tx
+            qy = s * px[i] + c * py[i] + ty
+            u, v = (qx, min(abs(qy), abs(W - qy))) if along_x else (qy, min(abs(qx), abs(L - qx)))
+            if v < tol and (u < -tol or u > end + tol):
+                past += 1
+        if past >= min_points:
+            total += lines[k, COUNT]
+    return total
 
 
 @njit
 def consistency(px: FloatArray, py: FloatArray, yaw: float, tx: float, ty: float, L: float, W: float,
-                tol: float, openings: FloatArray) -> FloatArray:
-    """Whole-scan evidence for one candidate; ``openings`` rows are (wall, from_m, to_m).
+                tol: float, openings: FloatArray, lines: FloatArray, min_points: int) -> FloatArray:
+    """Whole-scan evidence for one candidate; ``openings`` rows are (wall, from_m, to_m),
+    ``lines`` the extracted line table of the scan (sensor frame, see :func:`overhang`).
 
     Every return is classified against the beam it came along: on a wall, short of the wall the
     beam meets, or beyond it. Beyond returns through a known opening are explained; the others
@@ -170,6 +222,63 @@ def consistency(px: FloatArray, py: FloatArray, yaw: float, tx: float, ty: float
         support += min(per_wall[w], _WALL_SUPPORT_BEAMS)
     out[K_SHORT_COST] = short_cost
     out[K_PAST_CORNER] = past_corner
-    out[K_EVIDENCE] = support + _HIT_GAIN * hit - short_cost - cost - PAST_CORNER_COST * past_corner
+    out[K_OVERHANG] = overhang(px, py, lines, yaw, tx, ty, L, W, tol, min_points)
+    out[K_EVIDENCE] = (support + _HIT_GAIN * hit - short_cost - cost - PAST_CORNER_COST * past_corner
+                       - out[K_OVERHANG])
     return out
 
+
+
+@njit
+def screen(table: FloatArray, px: FloatArray, py: FloatArray, L: float, W: float, tol: float,
+           openings: FloatArray, lines: FloatArray, min_points: int, corners: FloatArray,
+           outside_m: float) -> tuple[FloatArray, FloatArray]:
+    """The distinct refined candidates whose footprint fits in the arena, with their consistency.
+
+    Rows of ``table`` (best score first) that repeat a better-scored pose (two proposals that
+    met) are dropped; so are poses that put a footprint ``corners`` row (x_m, y_m, sensor frame)
+    more than ``outside_m`` through a wall: the rover stands inside the arena. Returns the kept
+    rows and their :func:`consistency` rows, most evidence first.
+    """
+    finite = np.ones(table.shape[0], np.bool_)
+    for i in range(table.shape[0]):
+        for j in range(C_COV):
+            if not np.isfinite(table[i, j]):
+                finite[i] = False
+    rows = table[finite]
+    rows = rows[np.argsort(-rows[:, C_SCORE], kind="mergesort")]
+    n = rows.shape[0]
+    keep = np.zeros(n, np.bool_)
+    for i in range(n):
+        keep[i] = True
+        for q in range(i):
+            if (keep[q] and np.hypot(rows[q, C_TX] - rows[i, C_TX], rows[q, C_TY] - rows[i, C_TY]) < SAME_POSE_M
+                    and abs(wrap(rows[q, C_YAW] - rows[i, C_YAW])) < SAME_POSE_RAD):
+                keep[i] = False
+                break
+    fits = np.zeros(n, np.bool_)
+    for i in range(n):
+        if not keep[i]:
+            continue
+        c = np.cos(rows[i, C_YAW])
+        s = np.sin(rows[i, C_YAW])
+        inside = True
+        for k in range(corners.shape[0]):
+            cx = rows[i, C_TX] + c * corners[k, 0] - s * corners[k, 1]
+            cy = rows[i, C_TY] + s * corners[k, 0] + c * corners[k, 1]
+            if not (-outside_m <= cx <= L + outside_m and -outside_m <= cy <= W + outside_m):
+                inside = False
+                break
+        fits[i] = inside
+    kept = rows[fits]
+    stats = np.empty((kept.shape[0], K_COLUMNS))
+    for i in range(kept.shape[0]):
+        stats[i] = consistency(px, py, kept[i, C_YAW], kept[i, C_TX], kept[i, C_TY], L, W, tol, openings, lines,
+                               min_points)
+    order = np.argsort(-stats[:, K_EVIDENCE], kind="mergesort")
+    out_rows = np.empty((kept.shape[0], C_COLUMNS))
+    out_stats = np.empty((kept.shape[0], K_COLUMNS))
+    for i in range(order.shape[0]):
+        out_rows[i] = kept[order[i]]
+        out_stats[i] = stats[order[i]]
+    return out_rows, out_stats

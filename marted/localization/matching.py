@@ -14,20 +14,22 @@ contradicts it) times its separation from the admissible runner-up; a fix below
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
 
 from marted.arena import ArenaMap
 from marted.config import ArenaConfig, LocalizationConfig, RoverConfig
-from marted.geometry import lidar_step_angles_rad, wrap_pi, wrap_pi_array
+from marted.geometry import lidar_step_angles_rad, wrap_pi
 from marted.localization.consistency import (
     K_EVIDENCE,
     K_OPENING_COST,
+    K_OVERHANG,
     K_PAST_CORNER,
     K_SHORT_COST,
     PAST_CORNER_COST,
-    consistency,
+    screen,
 )
 from marted.localization.lines import compact_points, extract_line_table
 from marted.localization.proposals import propose
@@ -44,8 +46,6 @@ from marted.localization.table import (
     C_YAW,
     C_YIN,
     C_YSPAN,
-    SAME_POSE_M,
-    SAME_POSE_RAD,
     WALL_INDEX,
 )
 from marted.messages import FloatArray, LidarScan
@@ -63,10 +63,18 @@ _EVIDENCE_OK = -20.0
 _EVIDENCE_NONE = -120.0
 # Separation 1 - exp(-margin / _SEPARATION_BEAMS) from the runner-up's evidence margin.
 _SEPARATION_BEAMS = 12.0
+# ... widened by this fraction of the anomaly costs the best and the runner-up have in common.
+_COST_UNCERTAINTY = 0.5
 # A prior weighs a candidate by exp(-d2 / 2), d2 its squared Mahalanobis distance, counted as
 # this many beams of evidence per unit of log-likelihood.
 _PRIOR_BEAMS = 4.0
 _PRIOR_GATE_REASON = "no viable candidate within"
+
+
+def _anomaly_cost(k: Sequence[float]) -> float:
+    """Beams of evidence a candidate pays for what the map does not explain."""
+    return (float(k[K_SHORT_COST]) + float(k[K_OPENING_COST]) + PAST_CORNER_COST * float(k[K_PAST_CORNER])
+            + float(k[K_OVERHANG]))
 
 
 def match_table(px: FloatArray, py: FloatArray, wt: FloatArray, lines: FloatArray, L: float, W: float,
@@ -94,7 +102,7 @@ class Localizer:
         # Footprint corners relative to the sensor (lidar_forward_m ahead of the body origin).
         hl, hw = 0.5 * rover.length_m, 0.5 * rover.width_m
         f = self.lidar_forward_m
-        self._corners = ((hl - f, hw), (hl - f, -hw), (-hl - f, hw), (-hl - f, -hw), (0.0, 0.0))
+        self._corners = np.array([(hl - f, hw), (hl - f, -hw), (-hl - f, hw), (-hl - f, -hw), (0.0, 0.0)])
         self._openings = np.array([[WALL_INDEX[o.wall], o.from_m, o.to_m] for o in self.arena.openings],
                                   dtype=np.float64).reshape(-1, 3)
 
@@ -120,13 +128,8 @@ class Localizer:
         return self.fix(scan.angles_rad, ranges, initial=initial, yaw_hint_rad=yaw_hint_rad, prior=prior)
 
     def fix_tracked(self, scan: LidarScan, yaw_hint_rad: float | None, prior: PosePrior | None) -> Fix:
-        """A fix for a tracked rover: with the tracker's prior; when no candidate lies within the
-        prior gate, with the yaw hint alone, so the tracker's gate sees the fix and can count
-        consistent rejections (the rover was moved) instead of never getting one."""
-        fix = self.fix_scan(scan, yaw_hint_rad=yaw_hint_rad, prior=prior)
-        if prior is not None and not fix.ok and fix.reason.startswith(_PRIOR_GATE_REASON):
-            return self.fix_scan(scan, yaw_hint_rad=yaw_hint_rad)
-        return fix
+        """A fix for a tracked rover, with the tracker's yaw hint and prior (see :meth:`fix`)."""
+        return self.fix_scan(scan, yaw_hint_rad=yaw_hint_rad, prior=prior)
 
     def fix(self, angles_rad: npt.ArrayLike, ranges_m: npt.ArrayLike, *, initial: bool = False,
             yaw_hint_rad: float | None = None, prior: PosePrior | None = None) -> Fix:
@@ -135,7 +138,8 @@ class Localizer:
         ``initial``: the rover is known to stand in the start zone. ``yaw_hint_rad``: the AHRS
         (or tracker) yaw of the SENSOR in the arena frame. ``prior``: the sensor pose believed
         (the tracker's), which rejects candidates beyond ``prior_gate_sigmas`` of it and weighs
-        the others. With none of them, a fix is given only when one candidate stands out.
+        the others; when none lies within, its yaw (or the hint) alone breaks the symmetry.
+        With none of them, a fix is given only when one candidate stands out.
         """
         try:
             angles = np.asarray(angles_rad, dtype=np.float64)
@@ -167,36 +171,28 @@ class Localizer:
         seeds = np.empty((0, 3)) if prior is None else np.array([[prior.yaw_rad, prior.x_m, prior.y_m]])
         table = match_table(px, py, rr, lines, L, W, self._angle_tol_rad, cfg.coarse_tolerance_m,
                             cfg.inlier_tolerance_m, seeds)
-        return self._decide(table, px, py, float(rr.sum()), n_valid, int(lines.shape[0]), initial,
-                            yaw_hint_rad, prior)
+        rows, stats = screen(table, px, py, L, W, cfg.inlier_tolerance_m, self._openings, lines,
+                             cfg.min_segment_points, self._corners, _OUTSIDE_M)
+        n_lines = int(lines.shape[0])
+        weight_total = float(rr.sum())
+        fix = self._decide(rows, stats, weight_total, n_valid, n_lines, initial, yaw_hint_rad, prior)
+        if prior is not None and not fix.ok and fix.reason.startswith(_PRIOR_GATE_REASON):
+            # No candidate within the prior's gate (its own error was large, or the rover was
+            # moved): its yaw, or the hint, breaks the symmetry alone, so a tracker sees the fix
+            # and its own gate can count consistent rejections instead of never getting one.
+            hint = prior.yaw_rad if yaw_hint_rad is None else yaw_hint_rad
+            fix = self._decide(rows, stats, weight_total, n_valid, n_lines, initial, hint, None)
+        return fix
 
     # -- consistency, symmetry breaking and confidence ---------------------------------------------
 
-    def _decide(self, table: FloatArray, px: FloatArray, py: FloatArray, weight_total: float, n_valid: int,
-                n_lines: int, initial: bool, yaw_hint_rad: float | None, prior: PosePrior | None) -> Fix:
+    def _decide(self, rows: FloatArray, stats: FloatArray, weight_total: float, n_valid: int, n_lines: int,
+                initial: bool, yaw_hint_rad: float | None, prior: PosePrior | None) -> Fix:
         cfg = self.cfg
-        L, W = self.arena.length_m, self.arena.width_m
-        finite = np.isfinite(table[:, :C_COV]).all(axis=1)
-        table = table[finite]
-        table = table[np.argsort(-table[:, C_SCORE])]
-        keep = np.ones(table.shape[0], dtype=bool)
-        for i in range(1, table.shape[0]):
-            # A refined duplicate of a better-scored row (two proposals that met) is dropped.
-            prev = table[:i][keep[:i]]
-            same = ((np.hypot(prev[:, C_TX] - table[i, C_TX], prev[:, C_TY] - table[i, C_TY]) < SAME_POSE_M)
-                    & (np.abs(wrap_pi_array(prev[:, C_YAW] - table[i, C_YAW])) < SAME_POSE_RAD))
-            keep[i] = not same.any()
-        kept: list[list[float]] = table[keep].tolist()
-        # The rover stands inside the arena: a transform that puts its footprint through a wall
-        # is no candidate.
-        kept = [r for r in kept if self._fits(r[C_TX], r[C_TY], r[C_YAW])]
-        stats = [consistency(px, py, r[C_YAW], r[C_TX], r[C_TY], L, W, cfg.inlier_tolerance_m, self._openings)
-                 for r in kept]
-        order = sorted(range(len(kept)), key=lambda i: -float(stats[i][K_EVIDENCE]))
-        kept = [kept[i] for i in order]
-        stats = [stats[i] for i in order]
+        kept: list[list[float]] = rows.tolist()
+        st: list[list[float]] = stats.tolist()
         candidates = tuple(Candidate(r[C_TX], r[C_TY], r[C_YAW], r[C_SCORE] / weight_total, int(r[C_INLIERS]),
-                                     float(k[K_EVIDENCE])) for r, k in zip(kept, stats, strict=True))
+                                     float(k[K_EVIDENCE])) for r, k in zip(kept, st, strict=True))
 
         def failed(reason: str, confidence: float = 0.0) -> Fix:
             return Fix.failed(reason, candidates, n_valid, n_lines, confidence)
@@ -215,9 +211,9 @@ class Localizer:
             return too_few(kept[0])
         # Viable: near the best evidence over every yaw hypothesis, so a hint or a prior far from
         # the truth cannot promote a poor transform.
-        top_evidence = max(float(stats[i][K_EVIDENCE]) for i in usable)
+        top_evidence = max(float(st[i][K_EVIDENCE]) for i in usable)
         admissible = [i for i in usable
-                      if float(stats[i][K_EVIDENCE]) >= top_evidence - _VIABLE_MARGIN_BEAMS]
+                      if float(st[i][K_EVIDENCE]) >= top_evidence - _VIABLE_MARGIN_BEAMS]
         where = ""
         if initial:
             zone_end = self.arena.start_zone.x_max_m + cfg.start_zone_margin_m
@@ -245,14 +241,28 @@ class Localizer:
             for i in admissible:
                 prior_beams[i] = -0.5 * _PRIOR_BEAMS * d2[i]
             where = " near the prior"
-        admissible.sort(key=lambda i: -(float(stats[i][K_EVIDENCE]) + prior_beams[i]))
+        admissible.sort(key=lambda i: -(float(st[i][K_EVIDENCE]) + prior_beams[i]))
         best = admissible[0]
-        value = [float(stats[i][K_EVIDENCE]) + prior_beams[i] for i in admissible]
-        margin = value[0] - value[1] if len(admissible) > 1 else math.inf
-        separation = 1.0 - math.exp(-margin / _SEPARATION_BEAMS) if margin > 0.0 else 0.0
-        k = stats[best]
-        conflict = (float(k[K_SHORT_COST]) + float(k[K_OPENING_COST])
-                    + PAST_CORNER_COST * float(k[K_PAST_CORNER])) / n_valid
+        def nats(a: int, b: int) -> float:
+            # The evidence margin counts against the uncertainty of the anomalies that both
+            # candidates must posit (their costs are rough priors, known to about a factor 1.5):
+            # two poses that differ only in which wall they take to be missing are ambiguous
+            # however their opening costs happen to compare. The prior's margin is exact.
+            common = min(_anomaly_cost(st[a]), _anomaly_cost(st[b]))
+            return ((float(st[a][K_EVIDENCE]) - float(st[b][K_EVIDENCE]))
+                    / (_SEPARATION_BEAMS + _COST_UNCERTAINTY * common)
+                    + (prior_beams[a] - prior_beams[b]) / _SEPARATION_BEAMS)
+
+        # Candidates within the refinement's capture range of the best are the same answer (a
+        # local optimum of it): the runner-up is the best admissible candidate beyond it.
+        near_m, near_rad = cfg.coarse_tolerance_m, self._angle_tol_rad
+        rivals = [i for i in admissible[1:]
+                  if math.hypot(candidates[i].x_m - candidates[best].x_m, candidates[i].y_m - candidates[best].y_m)
+                  > near_m or abs(wrap_pi(candidates[i].yaw_rad - candidates[best].yaw_rad)) > near_rad]
+        margin = nats(best, rivals[0]) if rivals else math.inf
+        separation = 1.0 - math.exp(-margin) if margin > 0.0 else 0.0
+        k = st[best]
+        conflict = _anomaly_cost(k) / n_valid
         consistent = min(1.0, max(0.0, (_CONFLICT_MAX - conflict) / (_CONFLICT_MAX - _CONFLICT_OK)))
         consistent *= min(1.0, max(0.0, (float(k[K_EVIDENCE]) - _EVIDENCE_NONE) / (_EVIDENCE_OK - _EVIDENCE_NONE)))
         confidence = consistent * separation
@@ -260,8 +270,7 @@ class Localizer:
             if consistent < 1.0 and consistent < separation:
                 return failed(f"inconsistent: {100.0 * conflict:.0f} % of the returns contradict the best "
                               f"candidate (confidence {confidence:.2f} < {cfg.min_fix_confidence:g})", confidence)
-            top = value[0]
-            viable = sum(1 for v in value if v >= top - _SEPARATION_BEAMS * -math.log(1.0 - cfg.min_fix_confidence))
+            viable = 1 + sum(1 for i in rivals if nats(best, i) < -math.log(1.0 - cfg.min_fix_confidence))
             if not (initial or yaw_hint_rad is not None or prior is not None):
                 return failed(f"ambiguous: {viable} viable candidates (symmetric arena); "
                               "give the start zone, a yaw hint or a prior", confidence)
@@ -272,15 +281,6 @@ class Localizer:
         if not np.isfinite(cov).all() or np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0.0:
             return failed("degenerate geometry: the walls seen do not fix the pose", confidence)
         return Fix(True, c.x_m, c.y_m, c.yaw_rad, cov, candidates, "", n_valid, n_lines, confidence)
-
-    def _fits(self, x_m: float, y_m: float, yaw_rad: float) -> bool:
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        L, W = self.arena.length_m, self.arena.width_m
-        for a, b in self._corners:
-            cx, cy = x_m + c * a - s * b, y_m + s * a + c * b
-            if not (-_OUTSIDE_M <= cx <= L + _OUTSIDE_M and -_OUTSIDE_M <= cy <= W + _OUTSIDE_M):
-                return False
-        return True
 
     def _body_x_m(self, c: Candidate) -> float:
         # The sensor sits lidar_forward_m ahead of the body origin.

@@ -16,11 +16,11 @@ import numpy as np
 import numpy.typing as npt
 
 from marted.localization._jit import njit
-from marted.localization.lines import LENGTH_M, NORMAL_RAD, OFFSET_M
+from marted.localization.lines import COUNT, LENGTH_M, NORMAL_RAD, OFFSET_M
 from marted.localization.table import RIGHT, SAME_POSE_M, START, WALL_NORMAL_RAD, wrap
 from marted.messages import FloatArray
 
-YAW_LINES = 3  # longest lines that propose yaw hypotheses
+YAW_LINES = 3  # longest lines, and lines of most returns, that propose yaw hypotheses
 AXIS_LINES = 6  # longest lines per axis that propose a distinct coordinate
 # Densest rows/columns of returns proposed per axis (histogram of the rotated returns).
 PEAKS = 5
@@ -50,16 +50,21 @@ def _peaks(values: FloatArray, counts: npt.NDArray[np.int64], out: FloatArray) -
     nb = counts.shape[0]
     half = 0.5 * nb * _PEAK_BIN_M
     counts[:] = 0
+    b_lo = nb
+    b_hi = -1
     for i in range(values.shape[0]):
         b = int((values[i] + half) / _PEAK_BIN_M)
         if 0 <= b < nb:
             counts[b] += 1
+            b_lo = min(b_lo, b)
+            b_hi = max(b_hi, b)
     sep = int(_PEAK_SEPARATION_M / _PEAK_BIN_M)
     k = 0
     while k < out.shape[0]:
         best = -1
         bc = _PEAK_MIN_COUNT - 1
-        for b in range(1, nb - 1):
+        # Bins outside the occupied range sum to 0 and cannot be a peak.
+        for b in range(max(1, b_lo - 1), min(nb - 1, b_hi + 2)):
             cb = counts[b - 1] + counts[b] + counts[b + 1]
             if cb > bc:
                 bc = cb
@@ -90,11 +95,14 @@ def propose(px: FloatArray, py: FloatArray, lines: FloatArray, L: float, W: floa
     if k == 0 or px.shape[0] < 3:
         return np.empty((0, 4)), 0
     order = np.argsort(-lines[:, LENGTH_M])
-    # 1. Yaw hypotheses: a long line matched to each of the four wall directions.
-    yaws = np.empty(4 * YAW_LINES)
+    # 1. Yaw hypotheses: a long line matched to each of the four wall directions; and a line of
+    # many returns (a near wall seen over a short stretch, when sparse returns of dust or of
+    # grazing surfaces chain into long lines of few returns).
+    by_count = np.argsort(-lines[:, COUNT])
+    yaws = np.empty(8 * YAW_LINES)
     ny = 0
-    for oi in range(min(YAW_LINES, k)):
-        alpha = lines[order[oi], NORMAL_RAD]
+    for oi in range(2 * min(YAW_LINES, k)):
+        alpha = lines[order[oi] if oi < min(YAW_LINES, k) else by_count[oi - min(YAW_LINES, k)], NORMAL_RAD]
         for w in range(4):
             yaw = wrap(WALL_NORMAL_RAD[w] - alpha)
             dup = False

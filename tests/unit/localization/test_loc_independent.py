@@ -62,19 +62,72 @@ def test_a_known_opening_from_the_config_is_expected(localizer: Localizer) -> No
     assert b.candidates[0].evidence > a.candidates[0].evidence
 
 
-def test_prior_rejects_far_candidates_and_the_tracked_fix_falls_back_to_the_hint(localizer: Localizer) -> None:
+def test_a_prior_far_off_cannot_pull_the_fix_to_it(localizer: Localizer) -> None:
     ranges, (x, y, yaw) = _failing_case_scan(3)
     good = localizer.fix(gen.ANGLES_RAD, ranges, prior=PosePrior(x + 0.1, y - 0.1, yaw + 0.05, 0.2))
     assert good.ok and math.hypot(good.x_m - x, good.y_m - y) < 0.005
-    # A prior 2.5 m off (the hall-wall pose) with a tight sigma admits no well-supported pose.
+    # A prior 2.5 m off (at the hall-wall pose) with a tight sigma has no candidate within its
+    # gate: its yaw alone breaks the symmetry, and the fix is the true pose, not the prior's.
     off = PosePrior(x - 2.5, y, yaw, 0.1)
-    bad = localizer.fix(gen.ANGLES_RAD, ranges, prior=off)
-    assert not bad.ok and bad.reason.startswith("no viable candidate within")
+    fix = localizer.fix(gen.ANGLES_RAD, ranges, prior=off)
+    assert fix.ok and math.hypot(fix.x_m - x, fix.y_m - y) < 0.005
     codes = np.where(np.isfinite(ranges), RangeCode.VALID, RangeCode.NO_OBJECT).astype(np.uint8)
     a = gen.ANGLES_RAD
     scan = LidarScan(0.0, 0, 0, float(a[0]), float(a[1] - a[0]), np.nan_to_num(ranges), codes)
     tracked = localizer.fix_tracked(scan, yaw, off)
     assert tracked.ok and math.hypot(tracked.x_m - x, tracked.y_m - y) < 0.005
+    # With the prior's yaw 180 deg off as well, the fix follows that yaw to the twin (as a yaw
+    # hint would): the tracker's own gate, not the localizer, catches a prior that wrong.
+    twin = localizer.fix(gen.ANGLES_RAD, ranges, prior=PosePrior(x - 2.5, y, yaw + math.pi, 0.1))
+    assert not twin.ok or math.hypot(twin.x_m - (gen.L_M - x), twin.y_m - (gen.W_M - y)) < 0.01
+
+
+def _missing_end_scene(hall_m: float, pillar: bool) -> gen.Scene:
+    """The start end of the right wall missing (2.6 m) with the hall wall ``hall_m`` behind it, a
+    1.2 m gap in the left wall and optionally a pillar in the start wall's left corner: seen from
+    near the start wall, the hall is as good a right wall as the real left wall is a left one."""
+    scene = gen.Scene(gen.arena_walls({"right": [(0.0, 2.6)], "left": [(1.4, 2.6)]}))
+    gen._hall_behind("right", hall_m - gen.WALL_THICKNESS_M, scene)
+    if pillar:
+        scene.segments += [(0.0, 2.9, 0.3, 2.9), (0.3, 2.9, 0.3, 3.2), (0.3, 3.2, 0.0, 3.2)]
+    return scene
+
+
+@pytest.mark.parametrize("hall_m", [0.8, 1.3, 2.0])
+@pytest.mark.parametrize("pillar", [False, True])
+def test_a_hall_behind_a_missing_wall_end_is_never_taken_for_the_wall(localizer: Localizer, hall_m: float,
+                                                                       pillar: bool) -> None:
+    x, y, yaw = 0.26, 1.82, math.radians(170.0)
+    for seed in range(4):
+        ranges = gen.simulate(_missing_end_scene(hall_m, pillar), x, y, yaw, np.random.default_rng(seed))
+        fix = localizer.fix(gen.ANGLES_RAD, ranges, yaw_hint_rad=yaw - math.radians(10.0))
+        # A refusal is allowed (the pillar can hide what tells the two apart); a wrong fix is not.
+        assert not fix.ok or math.hypot(fix.x_m - x, fix.y_m - y) < 0.01, (seed, fix)
+
+
+def test_a_wall_running_on_past_a_corner_counts_against_the_candidate(localizer: Localizer) -> None:
+    from marted.localization.consistency import K_EVIDENCE, K_OVERHANG, consistency
+    from marted.localization.lines import compact_points, extract_line_table
+
+    # Along the start wall, 3.5 m of one straight line: a candidate shifted 1 m along it puts
+    # 1 m of the line past the corner.
+    cfg = Config().localization
+    x, y, yaw = 1.0, 1.5, math.pi
+    ranges = gen.simulate(gen.Scene(gen.arena_walls({})), x, y, yaw, np.random.default_rng(0))
+    px, py, _rr, start = compact_points(gen.ANGLES_RAD, ranges, cfg.min_range_m, cfg.max_range_m,
+                                        cfg.break_distance_m)
+    lines = extract_line_table(px, py, start, cfg.split_threshold_m, cfg.min_segment_points)
+    none = np.empty((0, 3))
+    k_true = consistency(px, py, yaw, x, y, gen.L_M, gen.W_M, 0.05, none, lines, cfg.min_segment_points)
+    k_shift = consistency(px, py, yaw, x, y + 1.0, gen.L_M, gen.W_M, 0.05, none, lines, cfg.min_segment_points)
+    assert k_true[K_OVERHANG] == 0.0
+    # The returns past the corner (on the start wall's line beyond y = W) condemn their line.
+    c, s = math.cos(yaw), math.sin(yaw)
+    qx, qy = c * px - s * py + x, s * px + c * py + y + 1.0
+    past = int(np.count_nonzero((np.abs(qx) < 0.05) & (qy > gen.W_M + 0.05)))
+    assert past >= cfg.min_segment_points
+    assert k_shift[K_OVERHANG] >= past
+    assert k_shift[K_EVIDENCE] < k_true[K_EVIDENCE] - k_shift[K_OVERHANG]
 
 
 def test_every_answer_carries_a_confidence(localizer: Localizer) -> None:
