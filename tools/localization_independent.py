@@ -1,19 +1,21 @@
 """Localization campaign on scans from an independent generator (issue 18).
 
-    .venv/bin/python tools/localization_independent.py [--seeds 700000:702000] [--json FILE]
+    .venv/bin/python tools/localization_independent.py [--seeds 5000000:5010000] [--json FILE] [--trials FILE]
 
 Every seed draws one scene (tools/independent_scans.py: wall gaps with structure behind, walls
 with one end missing, pillars, people outside, dust, mixed pixels, range-proportional noise) and
 one rover pose anywhere in the arena at any heading, and localizes the scan twice: with a yaw
 hint (AHRS-like, off by up to +-15 deg) and with a position prior (the tracker's pose, off by a
 draw from its own sigma). Reported: wrong fixes accepted (> 0.25 m or > 5 deg off), refusals per
-mode, position p95 and yaw p99 of the accepted fixes, and the fix time. Seeds 0-7999 were used
-for tuning; 700000-701999 are held out (never looked at while tuning).
+mode, position p95 and yaw p99 of the accepted fixes, and the fix time. Seeds 0-7999 and
+800000-809999 were used for tuning; 700000-701999 and 5000000-5009999 are held out (never looked
+at while tuning).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -28,7 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import independent_scans as gen
 
 from marted.config import Config
-from marted.localization import Fix, Localizer, PosePrior
+from marted.localization import Fix, PosePrior
+from marted.localization.warm import warm_up
 
 WRONG_M = 0.25
 WRONG_DEG = 5.0
@@ -73,8 +76,7 @@ def _judge(seed: int, mode: str, fix: object, truth: tuple[float, float, float],
 
 def run(seeds: range, config: Config | None = None) -> list[Trial]:
     cfg = config or Config()
-    loc = Localizer(cfg.rover, cfg.arena, cfg.localization)
-    loc.warm_up()
+    loc = warm_up(cfg.rover, cfg.arena, cfg.localization)
     trials: list[Trial] = []
     for seed in seeds:
         _scene, truth, ranges, rng = scan_for_seed(seed, cfg.rover.lidar_forward_m)
@@ -124,12 +126,18 @@ def summarize(trials: list[Trial]) -> dict[str, object]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", default="700000:702000",
-                        help="FIRST:END (end excluded); tuning 0:8000, held out 700000:702000 (default)")
+    parser.add_argument("--seeds", default="5000000:5010000",
+                        help="FIRST:END (end excluded); tuning 0:8000 and 800000:810000, held out "
+                             "700000:702000 and 5000000:5010000 (default)")
     parser.add_argument("--json", metavar="FILE", help="also write the document here")
+    parser.add_argument("--trials", metavar="FILE", help="also write every trial here, one JSON line each")
     args = parser.parse_args(argv)
     first, end = (int(v) for v in args.seeds.split(":"))
-    s = summarize(run(range(first, end)))
+    trials = run(range(first, end))
+    if args.trials:
+        Path(args.trials).write_text("".join(json.dumps(dataclasses.asdict(t)) + "\n" for t in trials),
+                                     encoding="utf-8")
+    s = summarize(trials)
     doc = {"seeds": args.seeds, **s}
     text = json.dumps(doc, indent=1)
     print(text)

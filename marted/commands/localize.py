@@ -58,11 +58,12 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from marted.io.scans import ScanFileError, read_scan_csv
-    from marted.localization import Fix, Localizer, PosePrior
+    from marted.localization import Fix, PosePrior
+    from marted.localization.warm import warm_up
 
     config = config_from_args(args)
-    localizer = Localizer(config.rover, config.arena, config.localization)
-    localizer.warm_up()  # so elapsed_ms times the localization, not loading compiled kernels
+    # Loads every kernel first, so elapsed_ms times the localization, not numba's start.
+    localizer = warm_up(config.rover, config.arena, config.localization)
     hint = None if args.yaw_hint is None else math.radians(args.yaw_hint)
     prior = None
     if args.prior is not None:

@@ -21,7 +21,7 @@ import numpy.typing as npt
 
 from marted.arena import ArenaMap
 from marted.config import ArenaConfig, LocalizationConfig, RoverConfig
-from marted.geometry import lidar_step_angles_rad, wrap_pi
+from marted.geometry import wrap_pi
 from marted.localization.consistency import (
     K_EVIDENCE,
     K_OPENING_COST,
@@ -77,6 +77,12 @@ def _anomaly_cost(k: Sequence[float]) -> float:
             + float(k[K_OVERHANG]))
 
 
+def _positive_definite(S: Sequence[Sequence[float]]) -> bool:
+    """Sylvester's criterion for a symmetric 3x3 matrix: every leading principal minor > 0."""
+    (a, b, c), (_, e, f), (_, _, k) = S
+    return a > 0.0 and a * e - b * b > 0.0 and a * (e * k - f * f) - b * (b * k - f * c) + c * (b * f - e * c) > 0.0
+
+
 def match_table(px: FloatArray, py: FloatArray, wt: FloatArray, lines: FloatArray, L: float, W: float,
                 angle_tol: float, coarse_tol: float, fine_tol: float, seeds: FloatArray) -> FloatArray:
     """Refined candidate transforms of one scan (rows: marted.localization.table columns).
@@ -105,17 +111,6 @@ class Localizer:
         self._corners = np.array([(hl - f, hw), (hl - f, -hw), (-hl - f, hw), (-hl - f, -hw), (0.0, 0.0)])
         self._openings = np.array([[WALL_INDEX[o.wall], o.from_m, o.to_m] for o in self.arena.openings],
                                   dtype=np.float64).reshape(-1, 3)
-
-    def warm_up(self) -> None:
-        """Compile (or load from the numba cache) every kernel, on a noise-free scan of the map."""
-        L, W = self.arena.length_m, self.arena.width_m
-        cx, cy = 0.4 * L, 0.45 * W
-        a = lidar_step_angles_rad()
-        c, s = np.cos(a), np.sin(a)
-        with np.errstate(divide="ignore"):
-            rx = np.where(c > 0, (L - cx) / c, -cx / c)
-            ry = np.where(s > 0, (W - cy) / s, -cy / s)
-        self.fix(a, np.minimum(np.abs(rx), np.abs(ry)), yaw_hint_rad=0.0)
 
     def fix_scan(self, scan: LidarScan, *, initial: bool = False, yaw_hint_rad: float | None = None,
                  prior: PosePrior | None = None) -> Fix:
@@ -278,7 +273,7 @@ class Localizer:
                           f"(confidence {confidence:.2f} < {cfg.min_fix_confidence:g})", confidence)
         c, r = candidates[best], kept[best]
         cov = np.asarray(r[C_COV:C_COV + 9], dtype=np.float64).reshape(3, 3) + self._floor
-        if not np.isfinite(cov).all() or np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0.0:
+        if not np.isfinite(cov).all() or not _positive_definite((0.5 * (cov + cov.T)).tolist()):
             return failed("degenerate geometry: the walls seen do not fix the pose", confidence)
         return Fix(True, c.x_m, c.y_m, c.yaw_rad, cov, candidates, "", n_valid, n_lines, confidence)
 

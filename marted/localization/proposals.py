@@ -124,13 +124,17 @@ def propose(px: FloatArray, py: FloatArray, lines: FloatArray, L: float, W: floa
     rys = np.empty(n)
     counts = np.zeros(_PEAK_BINS, np.int64)
     peaks = np.empty(PEAKS)
-    # Direction of the scan through each return (from its neighbours, when they are close).
-    tangent = np.full(n, np.nan)
+    # Unit direction of the scan through each return (from its neighbours, when they are close).
+    tan_x = np.full(n, np.nan)
+    tan_y = np.full(n, np.nan)
     for i in range(1, n - 1):
         dx = px[i + 1] - px[i - 1]
         dy = py[i + 1] - py[i - 1]
-        if dx * dx + dy * dy < _TANGENT_SPAN_M**2:
-            tangent[i] = np.arctan2(dy, dx)
+        d2 = dx * dx + dy * dy
+        if 0.0 < d2 < _TANGENT_SPAN_M**2:
+            norm = np.sqrt(d2)
+            tan_x[i] = dx / norm
+            tan_y[i] = dy / norm
     nc = 0
     txs = np.empty(per_axis)
     tys = np.empty(per_axis)
@@ -168,10 +172,10 @@ def propose(px: FloatArray, py: FloatArray, lines: FloatArray, L: float, W: floa
         for i in range(n):
             rx = c * px[i] - s * py[i]
             ry = s * px[i] + c * py[i]
-            # A return votes for the coordinate across the wall its neighbours run along.
-            tw = tangent[i] + yaw
-            rxs[i] = rx if abs(np.cos(tw)) < 0.5 else _NO_VOTE
-            rys[i] = ry if abs(np.sin(tw)) < 0.5 else _NO_VOTE
+            # A return votes for the coordinate across the wall its neighbours run along (the
+            # direction rotated into the arena: within 30 deg of the other axis).
+            rxs[i] = rx if abs(c * tan_x[i] - s * tan_y[i]) < 0.5 else _NO_VOTE
+            rys[i] = ry if abs(s * tan_x[i] + c * tan_y[i]) < 0.5 else _NO_VOTE
             rx_min = min(rx_min, rx)
             rx_max = max(rx_max, rx)
             ry_min = min(ry_min, ry)

@@ -71,7 +71,8 @@ def _score(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: float
 
 
 @njit
-def _inv3(H: FloatArray) -> tuple[FloatArray, float]:
+def _inv3(H: FloatArray, inv: FloatArray) -> float:
+    """``inv`` = H^-1 by cofactors (inf where H is singular); returns det H."""
     a, b, c = H[0, 0], H[0, 1], H[0, 2]
     d, e, f = H[1, 0], H[1, 1], H[1, 2]
     g, h, k = H[2, 0], H[2, 1], H[2, 2]
@@ -79,10 +80,9 @@ def _inv3(H: FloatArray) -> tuple[FloatArray, float]:
     B = -(d * k - f * g)
     C = d * h - e * g
     det = a * A + b * B + c * C
-    inv = np.empty((3, 3))
     if abs(det) < 1e-300:
         inv[:, :] = np.inf
-        return inv, det
+        return float(det)
     inv[0, 0] = A / det
     inv[0, 1] = -(b * k - c * h) / det
     inv[0, 2] = (b * f - c * e) / det
@@ -92,7 +92,7 @@ def _inv3(H: FloatArray) -> tuple[FloatArray, float]:
     inv[2, 0] = C / det
     inv[2, 1] = -(a * h - b * g) / det
     inv[2, 2] = (a * e - b * d) / det
-    return inv, det
+    return float(det)
 
 
 @njit
@@ -106,8 +106,7 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
     """
     n = px.shape[0]
     H = np.zeros((3, 3))
-    g = np.zeros(3)
-    J = np.zeros(3)
+    inv = np.empty((3, 3))
     lo = np.empty(4)  # per wall: extent of its inliers along the wall
     hi = np.empty(4)
     converged = False
@@ -116,8 +115,8 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
         tol = max(fine_tol, coarse_tol * 0.5**it)
         c = np.cos(yaw)
         s = np.sin(yaw)
-        H[:, :] = 0.0
-        g[:] = 0.0
+        g0 = g1 = g2 = 0.0
+        h00 = h01 = h02 = h11 = h12 = h22 = 0.0
         rss = 0.0
         count = 0
         score = 0.0
@@ -134,33 +133,33 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
                 continue
             # Signed distance to each wall line, positive inside; the nearest wall owns it.
             r = qx
-            J[0], J[1], J[2] = 1.0, 0.0, -ry
+            j0, j1, j2 = 1.0, 0.0, -ry
             w = START
             if abs(L - qx) < abs(r):
                 r = L - qx
-                J[0], J[1], J[2] = -1.0, 0.0, ry
+                j0, j1, j2 = -1.0, 0.0, ry
                 w = FAR
             if abs(qy) < abs(r):
                 r = qy
-                J[0], J[1], J[2] = 0.0, 1.0, rx
+                j0, j1, j2 = 0.0, 1.0, rx
                 w = RIGHT
             if abs(W - qy) < abs(r):
                 r = W - qy
-                J[0], J[1], J[2] = 0.0, -1.0, -rx
+                j0, j1, j2 = 0.0, -1.0, -rx
                 w = LEFT
             if abs(r) > tol:
                 continue
             # Huber weights while refining; the final pass gives plain least-squares J^T J.
             h = 1.0 if (last or abs(r) <= _HUBER_M) else _HUBER_M / abs(r)
-            g[0] += h * J[0] * r
-            g[1] += h * J[1] * r
-            g[2] += h * J[2] * r
-            H[0, 0] += h * J[0] * J[0]
-            H[0, 1] += h * J[0] * J[1]
-            H[0, 2] += h * J[0] * J[2]
-            H[1, 1] += h * J[1] * J[1]
-            H[1, 2] += h * J[1] * J[2]
-            H[2, 2] += h * J[2] * J[2]
+            g0 += h * j0 * r
+            g1 += h * j1 * r
+            g2 += h * j2 * r
+            h00 += h * j0 * j0
+            h01 += h * j0 * j1
+            h02 += h * j0 * j2
+            h11 += h * j1 * j1
+            h12 += h * j1 * j2
+            h22 += h * j2 * j2
             rss += r * r
             count += 1
             score += wt[i]
@@ -175,18 +174,22 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
                     x_in += 1
                 else:
                     y_in += 1
-        H[1, 0] = H[0, 1]
-        H[2, 0] = H[0, 2]
-        H[2, 1] = H[1, 2]
-        inv, det = _inv3(H)
+        H[0, 0], H[0, 1], H[0, 2] = h00, h01, h02
+        H[1, 0], H[1, 1], H[1, 2] = h01, h11, h12
+        H[2, 0], H[2, 1], H[2, 2] = h02, h12, h22
+        det = _inv3(H, inv)
         if last or not np.isfinite(det) or abs(det) < 1e-300:
             break
-        step = -(inv @ g)
-        tx += step[0]
-        ty += step[1]
-        yaw += step[2]
+        # The Gauss-Newton step -H^-1 g, written out (a 3x3 product through BLAS costs more than
+        # the pass over the returns).
+        s0 = -(inv[0, 0] * g0 + inv[0, 1] * g1 + inv[0, 2] * g2)
+        s1 = -(inv[1, 0] * g0 + inv[1, 1] * g1 + inv[1, 2] * g2)
+        s2 = -(inv[2, 0] * g0 + inv[2, 1] * g1 + inv[2, 2] * g2)
+        tx += s0
+        ty += s1
+        yaw += s2
         # Converged at the final gate: one more pass gives the plain least-squares statistics.
-        converged = tol <= fine_tol and abs(step[0]) + abs(step[1]) < 1e-4 and abs(step[2]) < 1e-5
+        converged = tol <= fine_tol and abs(s0) + abs(s1) < 1e-4 and abs(s2) < 1e-5
     out[C_YAW] = wrap(yaw)
     out[C_TX] = tx
     out[C_TY] = ty
@@ -198,7 +201,7 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
     out[C_XSPAN] = max(hi[START] - lo[START], hi[FAR] - lo[FAR], 0.0)
     out[C_YSPAN] = max(hi[RIGHT] - lo[RIGHT], hi[LEFT] - lo[LEFT], 0.0)
     sigma2 = rss / (count - 3) if count > 3 else np.inf
-    inv, det = _inv3(H)
+    _inv3(H, inv)
     for a in range(3):
         for b in range(3):
             out[C_COV + 3 * a + b] = sigma2 * inv[a, b]
