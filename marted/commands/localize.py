@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the LIDAR is believed to be (e.g. the tracker's pose): x and y in "
                              "metres, YAW in degrees in the arena frame (like --yaw-hint), SIGMA_M its "
                              f"position sigma in metres (default {DEFAULT_PRIOR_SIGMA_M:g}); candidates "
-                             "far outside it are rejected and it settles ambiguity")
+                             "outside its gate are rejected and it settles ambiguity; with none inside, "
+                             "its YAW alone breaks the arena's symmetry")
     add_config_argument(parser)
 
 

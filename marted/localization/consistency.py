@@ -6,7 +6,9 @@ wall line, which needs an opening: a known one from the map, or one inferred fro
 that cross there). Every anomaly costs the cheaper of one per return and a fixed cost plus one
 per metre of its size, so a pillar or an entrance gap with the hall behind is cheap while a
 wall displaced by a wrong candidate, seen as a long unmapped wall inside or a wide opening, is
-not. Each wall seen adds support up to a cap, so a near hall wall filling many beams cannot
+not. A matched wall must explain its returns: a line of the scan laid on a wall that runs on
+past the wall's corner is a longer wall than the map's, and all its returns count against.
+Each wall seen adds support up to a cap, so a near hall wall filling many beams cannot
 outweigh the walls far away. The evidence is that support minus the costs, in beams.
 """
 
