@@ -15,12 +15,9 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from marted.arena import ArenaMap
 from marted.attitude import ahrs, zeroing
 from marted.config import Config
-from marted.geometry import LIDAR_STEPS, lidar_step_angles_rad
 from marted.localization.matching import Fix, Localizer, PosePrior
 from marted.localization.tracker import FixDecision, PoseTracker
 from marted.messages import Attitude, ImuSample, LidarScan, OccupancyGrid, Pose2D, Waypoint, WheelOdometry
@@ -59,8 +56,8 @@ class Estimator:
         self.attitudes: deque[Attitude] = deque(maxlen=HISTORY)
         self.calibration: zeroing.Calibration | None = None
         self.imu_rejected = 0
-        self.localizer = Localizer(config)
-        self.tracker = PoseTracker(config)
+        self.localizer = Localizer(config.rover, config.arena, config.localization)
+        self.tracker = PoseTracker(config.rover, config.localization)
         self.poses: deque[Pose2D] = deque(maxlen=HISTORY)
         self.odometry: WheelOdometry | None = None
         self.region: Region = arena_region(self.arena.length_m, self.arena.width_m,
@@ -221,10 +218,11 @@ class Estimator:
     # ------------------------------------------------------------------ kernels
     def warm_up(self) -> None:
         """Load or compile every numba kernel the mission calls, so none compiles after READY."""
+        from marted.localization.warm import warm_up as localization_warm_up
         from marted.perception.warm import warm_up as perception_warm_up
         from marted.planning.warm import warm_up as planning_warm_up
 
+        c = self.config
         planning_warm_up()
-        perception_warm_up(self.config.perception, self.config.rover.lidar_height_m)
-        angles = lidar_step_angles_rad()
-        self.localizer.fix(angles, np.full(LIDAR_STEPS, 2.0), initial=True)
+        perception_warm_up(c.perception, c.rover.lidar_height_m)
+        localization_warm_up(c.rover, c.arena, c.localization)

@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the LIDAR is believed to be (e.g. the tracker's pose): x and y in "
                              "metres, YAW in degrees in the arena frame (like --yaw-hint), SIGMA_M its "
                              f"position sigma in metres (default {DEFAULT_PRIOR_SIGMA_M:g}); candidates "
-                             "far outside it are rejected and it settles ambiguity")
+                             "outside its gate are rejected and it settles ambiguity; with none inside, "
+                             "its YAW alone breaks the arena's symmetry")
     add_config_argument(parser)
 
 
@@ -57,12 +58,13 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from marted.localization.matching import Fix, Localizer, PosePrior
-    from marted.localization.scan_io import ScanFileError, read_scan_csv
+    from marted.io.scans import ScanFileError, read_scan_csv
+    from marted.localization import Fix, PosePrior
+    from marted.localization.warm import warm_up
 
     config = config_from_args(args)
-    localizer = Localizer(config)
-    localizer.warm_up()  # so elapsed_ms times the localization, not loading compiled kernels
+    # Loads every kernel first, so elapsed_ms times the localization, not numba's start.
+    localizer = warm_up(config.rover, config.arena, config.localization)
     hint = None if args.yaw_hint is None else math.radians(args.yaw_hint)
     prior = None
     if args.prior is not None:

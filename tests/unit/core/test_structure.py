@@ -35,7 +35,6 @@ MAX_DOCSTRING_LINES = 15
 KNOWN_IMPURE: set[tuple[str, str]] = {
     ("drivers.can.emulator", "marted.sim"),
     ("drivers.hokuyo.emulator", "marted.sim"),
-    ("marted.localization.scan_io", ".read_text()"),
 }
 # Import cycles (strongly connected modules); a cycle may shrink to a part of one of these.
 KNOWN_CYCLES: list[frozenset[str]] = [
@@ -52,7 +51,6 @@ KNOWN_LONG_MODULES: dict[str, int] = {
     "marted/campaign.py": 519,
     "marted/config.py": 792,
     "marted/io/recorder.py": 447,
-    "marted/localization/matching.py": 935,
     "marted/perception/detect.py": 844,
     "marted/perception/ground.py": 430,
     "marted/sim/world.py": 406,
@@ -65,7 +63,6 @@ KNOWN_LONG_DOCSTRINGS: dict[str, int] = {
     "drivers/hokuyo/codec.py": 16,
     "drivers/hokuyo/emulator.py": 32,
     "drivers/phidget/imu.py": 16,
-    "marted/localization/matching.py": 41,
     "marted/localization/tracker.py": 17,
     "marted/operator/protocol.py": 16,
     "marted/perception/detect.py": 54,
