@@ -180,6 +180,20 @@ class LidarConfig(Section):
     # How long start() waits out a sensor that refuses time sync (status 10) while it boots,
     # retrying with the reconnect backoff.
     boot_timeout_ms: Annotated[int, Field(ge=0)] = 30000
+    # Which echo of a step the estimators take (marted.perception.echo): "surface" picks the echo
+    # whose intensity for its range fits a surface and drops dust; "first" takes the first echo.
+    # Needs intensities (ME/NE) and, to see through dust, every echo (NE).
+    echo: Literal["surface", "first"] = "surface"
+    # Sensor calibration: intensity of a white Lambertian target at 1 m, normal incidence (the
+    # receiver saturates nearer than echo_near_m).
+    echo_intensity_at_1m: Pos = 4000.0
+    echo_near_m: Pos = 0.3
+    # Largest apparent reflectance of a dust echo: pi / (2 S) of an optically thick cloud, lidar
+    # ratio S >= 40 sr for mineral dust.
+    echo_dust_max_reflectance: Annotated[float, Field(gt=0, lt=1)] = 0.04
+    # A weaker echo is a surface only on a run of this many steps, neighbours within the tolerance.
+    echo_run_steps: Annotated[int, Field(ge=2, le=100)] = 8
+    echo_run_tolerance_m: Pos = 0.05
 
     @model_validator(mode="after")
     def _steps(self) -> LidarConfig:
@@ -510,12 +524,38 @@ class SimLidarConfig(Section):
     dust_spurious_max_m: Pos = 1.5
     min_range_m: Pos = 0.1
     max_range_m: Pos = 30.0
+    # Intensity (marted.sim.lidar_model): intensity_at_1m * reflectance * cos(incidence) / r^2, r
+    # clamped at intensity_near_m, with a relative 1-sigma noise; regolith floor, and structures.
+    intensity_at_1m: Pos = 4000.0
+    intensity_near_m: Pos = 0.3
+    intensity_noise: Annotated[float, Field(ge=0, le=0.5)] = 0.05
+    regolith_reflectance: Annotated[float, Field(gt=0, le=1)] = 0.3
+    structure_reflectance: Annotated[float, Field(gt=0, le=1)] = 0.6
 
     @model_validator(mode="after")
     def _range_ordered(self) -> SimLidarConfig:
         if not self.min_range_m < self.dust_spurious_max_m <= self.max_range_m:
             raise ValueError("needs min_range_m < dust_spurious_max_m <= max_range_m")
         return self
+
+
+class SimDustConfig(Section):
+    """Airborne regolith dust raised by digging and dumping (:mod:`marted.sim.dust`); off by default."""
+
+    enabled: bool = False
+    density_per_m: Annotated[float, Field(ge=0, le=20)] = 1.5  # extinction at the scoop while digging
+    plume_radius_m: Annotated[float, Field(gt=0, le=5)] = 0.4  # 1-sigma size of a fresh puff
+    plume_height_m: Annotated[float, Field(ge=0, le=2)] = 0.3  # puff centre above the floor
+    diffusivity_m2_s: Annotated[float, Field(ge=0, le=1)] = 0.01
+    drift_speed_m_s: Annotated[float, Field(ge=0, le=2)] = 0.05
+    settling_s: Annotated[float, Field(gt=0, le=3600)] = 20.0
+    emit_interval_s: Annotated[float, Field(gt=0, le=10)] = 0.5
+    # Dust echo strength: pi / (2 S) (1 - exp(-2 sigma range_cell_m)) with lidar ratio S and
+    # speckle of speckle_cells independent cells; the surface echo is lost below min_transmission.
+    lidar_ratio_sr: Annotated[float, Field(ge=10, le=200)] = 50.0
+    range_cell_m: Annotated[float, Field(gt=0, le=2)] = 0.3
+    speckle_cells: Annotated[int, Field(ge=1, le=1000)] = 16
+    min_transmission: Annotated[float, Field(gt=0, lt=1)] = 0.1
 
 
 class SimDriveConfig(Section):
@@ -582,6 +622,7 @@ class SimConfig(Section):
     terrain: SimTerrainConfig = SimTerrainConfig()
     imu: SimImuConfig = SimImuConfig()
     lidar: SimLidarConfig = SimLidarConfig()
+    dust: SimDustConfig = SimDustConfig()
     drive: SimDriveConfig = SimDriveConfig()
     faults: SimFaultsConfig = SimFaultsConfig()
     # Walls with a gap (entrance) and boxes the a priori map does not know (pillars). The gap is

@@ -1,29 +1,26 @@
-"""The Hokuyo UTM-30LX-EW as a measurement model: sensor pose, beam geometry, ranges and codes.
+"""The Hokuyo UTM-30LX-EW as a measurement model: sensor pose, beam geometry, ranges, intensity, echoes.
 
 Step geometry per hardware.md section 2: 1081 steps (0..1080), step ``i`` at angle
 ``(i - 540) * 2*pi/1440`` counter-clockwise about the sensor z axis, step 540 along sensor x.
-A beam is cast in 3D (:mod:`marted.sim.raycast`) from the sensor pose, which is built in the
-order of the frames in :mod:`marted.messages`: body pose ``R_body = Rz(yaw) Ry(pitch) Rx(roll)``
-with its origin on the ground, then the mount offset ``(lidar_forward_m, 0, lidar_height_m)``
-in the body, then the gimbal ``R_sensor_in_body = Rx(gimbal_roll) Ry(gimbal_pitch)``. With the
-right-hand rule about y in a z-up frame a POSITIVE gimbal pitch tilts the beam DOWN.
+A beam is cast in 3D (:mod:`marted.sim.raycast`) from the sensor pose: body pose
+``R_body = Rz(yaw) Ry(pitch) Rx(roll)`` on the ground, the mount offset ``(lidar_forward_m, 0,
+lidar_height_m)``, then the gimbal ``Rx(gimbal_roll) Ry(gimbal_pitch)`` (positive pitch: beam down).
 
-Measurement model: the true distance plus Gaussian noise of ``range_noise_m``; a measured
-distance below ``min_range_m`` is reported as TOO_NEAR, no surface within ``max_range_m`` as
-NO_OBJECT; a fraction ``dust_dropout`` of beams is lost to dust, of which
-``dust_spurious_fraction`` return a short spurious distance (a dust cloud between the sensor and
-the target) and the rest the MEASUREMENT_ERROR code.
-
-Fidelity: the 25 ms sweep is treated as instantaneous (no motion skew within a scan); no beam
-divergence (about 0.25 deg on the real sensor), no mixed pixels at edges, no range bias that
-depends on distance, incidence or reflectivity, no intensity and no multi-echo; dust is
-independent per beam (real dust comes in clouds); sunlight interference is not modelled.
+Ranges: the true distance plus Gaussian noise of ``range_noise_m``; below ``min_range_m`` TOO_NEAR,
+nothing within ``max_range_m`` NO_OBJECT; ``dust_dropout`` is the older independent per-beam dust
+(lost beams, some short spurious returns). :func:`simulate_echo_scan` adds what the EW variant
+reports: intensity ``I1 * rho * cos(incidence) / max(r, r_near)^2`` (Lambertian, regolith or
+structure reflectance, relative noise) and up to 3 echoes a step, nearest first, with the dust
+of :mod:`marted.sim.dust` (an early weak echo; a surface dimmed or lost behind it).
+Fidelity: the 25 ms sweep is instantaneous (no motion skew); no beam divergence, mixed pixels,
+range bias with distance or reflectivity, or sunlight.
 """
-
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -33,8 +30,12 @@ from marted.geometry import rot_x, rot_y, rot_z, sensor_transform  # noqa: F401 
 from marted.messages import RangeCode
 from marted.sim.world import World
 
+if TYPE_CHECKING:
+    from marted.sim.dust import DustField
+
 FloatArray = npt.NDArray[np.float64]
 UInt8Array = npt.NDArray[np.uint8]
+BoolArray = npt.NDArray[np.bool_]
 
 N_STEPS = 1081
 FRONT_STEP = 540
@@ -42,6 +43,7 @@ STEPS_PER_REV = 1440
 ANGLE_INCREMENT_RAD = 2.0 * math.pi / STEPS_PER_REV
 # Cast a little past the maximum range so noise can push a far return over the limit.
 _CAST_MARGIN_M = 1.0
+MAX_ECHOES = 3
 
 
 def step_angles_rad(first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatArray:
@@ -117,6 +119,80 @@ def simulate_scan(world: World, R: FloatArray, p: FloatArray, rng: np.random.Gen
                   first_step: int = 0, last_step: int = N_STEPS - 1) -> tuple[FloatArray, UInt8Array]:
     """One scan of steps ``first_step..last_step`` from sensor pose (R, p)."""
     return apply_sensor_model(true_ranges(world, R, p, lidar, first_step, last_step), rng, lidar)
+
+
+@dataclass(frozen=True, slots=True)
+class EchoScanSim:
+    """A scan with every echo: ``ranges_m``/``codes``/``intensities`` are the first echo's;
+    ``echo_*`` have shape (steps, 3), nearest first, NaN / 0 where fewer; ``echo_is_dust`` is the
+    simulator's truth of which echoes came from dust."""
+
+    ranges_m: FloatArray
+    codes: UInt8Array
+    intensities: FloatArray
+    echo_ranges_m: FloatArray
+    echo_intensities: FloatArray
+    echo_is_dust: BoolArray
+
+
+def surface_intensity(t_m: FloatArray, cos_incidence: FloatArray, reflectance: FloatArray,
+                      lidar: SimLidarConfig) -> FloatArray:
+    """Noise-free intensity of a Lambertian surface at distance ``t_m``."""
+    r = np.maximum(np.where(np.isfinite(t_m), t_m, 1.0), lidar.intensity_near_m)
+    return np.asarray(lidar.intensity_at_1m * reflectance * cos_incidence / r ** 2)
+
+
+def simulate_echo_scan(world: World, R: FloatArray, p: FloatArray, rng: np.random.Generator, lidar: SimLidarConfig,
+                       first_step: int = 0, last_step: int = N_STEPS - 1, *, dust: DustField | None = None,
+                       t_s: float = 0.0, aux_rng: np.random.Generator | None = None) -> EchoScanSim:
+    """One multi-echo scan with intensities. ``rng`` draws exactly what :func:`simulate_scan` does
+    (the same surface ranges for a seed); intensity noise and dust come from ``aux_rng``/``dust``."""
+    Ra, pa = _check_pose(R, p)
+    dirs = beam_dirs(Ra, first_step, last_step)
+    scene = world.scene
+    t_true = scene.cast(pa, dirs, lidar.max_range_m + _CAST_MARGIN_M)
+    ranges, codes = apply_sensor_model(t_true, rng, lidar)
+    n = t_true.shape[0]
+    aux = aux_rng if aux_rng is not None else np.random.default_rng(0)
+    normals, on_box = scene.normals(pa, dirs, t_true)
+    cos_inc = np.abs(np.einsum("ij,ij->i", np.nan_to_num(normals), dirs))
+    rho = np.where(on_box, lidar.structure_reflectance, lidar.regolith_reflectance)
+    strength = surface_intensity(ranges, cos_inc, rho, lidar) * (1.0 + lidar.intensity_noise * aux.standard_normal(n))
+    surface_ok = codes == RangeCode.VALID
+    dust_r = np.full(n, np.nan)
+    dust_i = np.zeros(n)
+    if dust is not None:
+        beams = dust.beams(pa, dirs, np.minimum(t_true, lidar.max_range_m), t_s)
+        transmission = np.exp(-2.0 * beams.tau_surface)
+        strength = strength * transmission
+        lost = surface_ok & (transmission < dust.cfg.min_transmission)
+        dust.occluded += int(np.count_nonzero(lost))
+        surface_ok &= ~lost
+        codes = codes.copy()
+        codes[lost] = RangeCode.MEASUREMENT_ERROR
+        measured = beams.dust_range_m + lidar.range_noise_m * aux.standard_normal(n)
+        has = np.isfinite(measured) & (measured >= lidar.min_range_m) & (measured <= lidar.max_range_m)
+        # Two echoes closer than a range cell are one pulse: the surface's.
+        has &= ~(surface_ok & (ranges - measured < dust.cfg.range_cell_m))
+        dust_r = np.where(has, measured, np.nan)
+        r_d = np.maximum(np.where(has, measured, 1.0), lidar.intensity_near_m)
+        dust_i = np.where(has, lidar.intensity_at_1m * beams.dust_reflectance / r_d ** 2, 0.0)
+        dust.dust_echoes += int(np.count_nonzero(has))
+    surf_i = np.where(surface_ok, np.clip(np.rint(strength), 1.0, None), 0.0)
+    dust_i = np.where(np.isfinite(dust_r), np.clip(np.rint(dust_i), 1.0, None), 0.0)
+    has_dust = np.isfinite(dust_r)
+    echo_r = np.full((n, MAX_ECHOES), np.nan)
+    echo_i = np.zeros((n, MAX_ECHOES))
+    is_dust = np.zeros((n, MAX_ECHOES), dtype=bool)
+    echo_r[:, 0] = np.where(has_dust, dust_r, np.where(surface_ok, ranges, np.nan))
+    echo_i[:, 0] = np.where(has_dust, dust_i, surf_i)
+    is_dust[:, 0] = has_dust
+    both = has_dust & surface_ok
+    echo_r[both, 1] = ranges[both]
+    echo_i[both, 1] = surf_i[both]
+    codes = codes.copy()
+    codes[has_dust] = RangeCode.VALID  # the dust echo is what the sensor reports first
+    return EchoScanSim(echo_r[:, 0].copy(), codes, echo_i[:, 0].copy(), echo_r, echo_i, is_dust)
 
 
 def scan_points(ranges_m: FloatArray, R: FloatArray, p: FloatArray, first_step: int = 0) -> FloatArray:

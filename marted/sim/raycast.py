@@ -16,8 +16,8 @@ Outside the arena the floor is the plane z = 0. Rays return their distance along
 direction, or ``inf`` for no hit within ``max_t``.
 
 Fidelity: rays are infinitely thin lines (no beam divergence, no partial hits on edges, no
-mixed pixels), every surface returns the beam regardless of incidence angle, and only the first
-surface along a ray counts (no multi-echo).
+mixed pixels); only the first surface along a ray counts. :meth:`Scene.normals` gives the
+surface normal at a hit, for the intensity model's incidence angle.
 """
 
 from __future__ import annotations
@@ -40,6 +40,8 @@ _INF = math.inf
 _BIG = 1e30
 # Bounds are padded so a flat floor (min = max) still gives a non-empty interval to search.
 _PAD_M = 1e-6
+# A hit this close to a box's face lies on that face (the slab test's rounding is far smaller).
+_ON_BOX_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,45 @@ class Scene:
         t: FloatArray = cast_rays(o, d, max_t, self.boxes, self.heights_m, self.cell_m, self.length_m,
                                   self.width_m, TILE_CELLS, self.tile_max_m, self.tile_min_m)
         return t
+
+    def normals(self, origins: FloatArray, dirs: FloatArray, t: FloatArray) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """Unit surface normals (N x 3) at the hits ``origins + t * dirs`` and whether each is on a box.
+
+        A hit within ``_ON_BOX_M`` of a box face takes that face's normal, else the floor's: the
+        bilinear patch's gradient inside the arena, up (z) outside it. Misses (``inf``) get NaN.
+        """
+        d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+        o = np.broadcast_to(np.asarray(origins, dtype=np.float64), d.shape)
+        tt = np.asarray(t, dtype=np.float64).reshape(-1)
+        hit = np.isfinite(tt)
+        pts = o + np.where(hit, tt, 0.0)[:, None] * d
+        n = np.zeros_like(pts)
+        on_box = np.zeros(tt.shape[0], dtype=bool)
+        for box in self.boxes:
+            lo, hi = box[0::2], box[1::2]
+            near = hit & ~on_box & np.all((pts >= lo - _ON_BOX_M) & (pts <= hi + _ON_BOX_M), axis=1)
+            if not near.any():
+                continue
+            gaps = np.concatenate([np.abs(pts[near] - lo), np.abs(pts[near] - hi)], axis=1)  # (m, 6)
+            face = np.argmin(gaps, axis=1)
+            rows = np.flatnonzero(near)
+            n[rows, face % 3] = np.where(face < 3, -1.0, 1.0)
+            on_box[rows] = True
+        floor = hit & ~on_box
+        x, y = pts[floor, 0], pts[floor, 1]
+        ny, nx = self.heights_m.shape[0] - 1, self.heights_m.shape[1] - 1
+        inside = (x >= 0.0) & (x <= self.length_m) & (y >= 0.0) & (y <= self.width_m)
+        u, v = np.where(inside, x, 0.0) / self.cell_m, np.where(inside, y, 0.0) / self.cell_m
+        i = np.clip(np.floor(u).astype(np.int64), 0, nx - 1)
+        j = np.clip(np.floor(v).astype(np.int64), 0, ny - 1)
+        fu, fv = u - i, v - j
+        h = self.heights_m
+        dzdx = ((h[j, i + 1] - h[j, i]) * (1 - fv) + (h[j + 1, i + 1] - h[j + 1, i]) * fv) / self.cell_m
+        dzdy = ((h[j + 1, i] - h[j, i]) * (1 - fu) + (h[j + 1, i + 1] - h[j, i + 1]) * fu) / self.cell_m
+        g = np.stack([np.where(inside, -dzdx, 0.0), np.where(inside, -dzdy, 0.0), np.ones_like(x)], axis=1)
+        n[floor] = g / np.linalg.norm(g, axis=1, keepdims=True)
+        n[~hit] = np.nan
+        return n, on_box
 
 
 def tile_bounds(h: FloatArray, tile_cells: int) -> tuple[FloatArray, FloatArray]:
