@@ -48,6 +48,7 @@ from marted.messages import (
     WheelOdometry,
 )
 from marted.perception.detect import detect_sweep
+from marted.perception.echo import EchoFilter
 from marted.perception.grid import MapFusion, arena_grid
 from marted.perception.result import Detection, PerceptionError, arena_region
 from marted.perception.sweep import assemble_sweep, ground_range_pitches, pose_interpolator
@@ -180,6 +181,7 @@ class Daemon:
         self._scans_since_s = -math.inf  # take_scans wants scans measured from then on
         self._scan_queue: asyncio.Queue[LidarScan] = asyncio.Queue()
         self._scan_request = asyncio.Event()
+        self.echo_filter = EchoFilter(config.lidar)  # surface echoes through dust (lidar.echo)
         self._gimbal_history = GimbalHistory()
         self.metrics = Metrics()
         self.state_name = "idle"
@@ -404,7 +406,7 @@ class Daemon:
         if self.recorder is not None:
             self.recorder.scan(scan)
         self._scan_wanted -= 1
-        self._scan_queue.put_nowait(scan)
+        self._scan_queue.put_nowait(self.echo_filter(scan))
 
     async def _drive_step(self) -> None:
         now = self.clock.now_s()

@@ -27,6 +27,7 @@ from marted.hal import open_devices
 from marted.io.grid import write_grid
 from marted.messages import Cell
 from marted.mission import Mission, MissionResult
+from marted.sim.dust import field_of
 from marted.sim.rig import SimRig
 
 log = structlog.get_logger(__name__)
@@ -117,7 +118,11 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
                 recorder.truth(clock.now_s(), s.x_m, s.y_m, s.yaw_rad, s.roll_rad, s.pitch_rad)
             if daemon.level_intended:
                 tilts.append(_true_scan_tilt_deg(rig, clock.now_s()))
+            if dust is not None:  # the scoop raises dust while the mission digs or dumps
+                dust.note(clock.now_s(), s.x_m, s.y_m, s.yaw_rad, float(rig.world.height_at(s.x_m, s.y_m)),
+                          daemon.state_name in ("dig", "dump"))
 
+    dust = field_of(rig)
     sampler = asyncio.create_task(sample_truth(), name="sim.truth")
     hook_task: asyncio.Task[None] | None = (
         asyncio.create_task(hook(daemon, rig), name="sim.hook") if hook is not None else None)
@@ -174,6 +179,9 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         "plans": m.plans,
         "safe_stops": [{"t_s": round(t, 2), "reason": r} for t, r in result.safe_stops],
         "recoveries": result.recoveries,
+        # Echoes the daemon judged dust, and first echoes it dropped for them (marted.perception.echo).
+        "dust_echoes_seen": daemon.echo_filter.seen,
+        "dust_echoes_rejected": daemon.echo_filter.rejected,
         "imu_samples": m.imu_samples,
         "imu_rejected": m.imu_rejected,
         "task_overruns": {k: v.overruns for k, v in daemon.runner.stats.items()},

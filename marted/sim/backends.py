@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from typing import Any
 
 from marted.clock import Clock, VirtualTimeLoop, sleep_until
 from marted.config import Config
@@ -142,6 +143,8 @@ class SimLidar:
         self.first_step = config.lidar.first_step
         self.last_step = config.lidar.last_step
         self._lidar_cfg = config.sim.lidar
+        # What the stream asks for (lidar.stream_command): ME/NE intensities, ND/NE every echo.
+        self._stream = config.lidar.stream_command
         self._silence_s = config.lidar.silence_timeout_ms * 1e-3
         self._started = False
         self._next_k = 0
@@ -157,7 +160,6 @@ class SimLidar:
         self._started = False
 
     async def scan(self) -> LidarScan:
-        from marted.sim.lidar_model import simulate_scan
 
         if not self._started:
             raise DeviceError("sim lidar", "scan() before start()")
@@ -197,15 +199,12 @@ class SimLidar:
         g_roll, g_pitch = rig.servos.angles_at(t_k)
         loop = asyncio.get_running_loop()
         if isinstance(loop, VirtualTimeLoop):
-            ranges, codes = simulate_scan(rig.world, R, p, rig.lidar_rng, self._lidar_cfg, self.first_step,
-                                          self.last_step)
+            ranges, codes, extra = self._measure(R, p, t_k)
         else:
             # On the wall clock the ray cast (about 0.7 ms, a nogil kernel) runs beside the loop,
             # as the real sensor measures beside the daemon: on the loop it would delay the 16 ms
             # attitude task that shares the loop with this simulated device.
-            ranges, codes = await loop.run_in_executor(
-                None, simulate_scan, rig.world, R, p, rig.lidar_rng, self._lidar_cfg, self.first_step,
-                self.last_step)
+            ranges, codes, extra = await loop.run_in_executor(None, self._measure, R, p, t_k)
         self.scans += 1
         device_t_ms = (round(t_k * 1000.0) + rig.lidar_clock_offset_ms) & 0xFFFFFF
         return LidarScan(
@@ -219,7 +218,32 @@ class SimLidar:
             scan_period_s=_SCAN_PERIOD_S,
             gimbal_roll_rad=g_roll,
             gimbal_pitch_rad=g_pitch,
+            **extra,
         )
+
+    def _measure(self, R: Any, p: Any, t_s: float) -> tuple[Any, Any, dict[str, Any]]:
+        """Ranges and codes, plus the intensities and echoes the stream asks for (dust: always echoes)."""
+        from marted.sim.dust import field_of
+        from marted.sim.lidar_model import simulate_echo_scan, simulate_scan
+
+        rig = self.rig
+        dust = field_of(rig)
+        if self._stream == "MD" and dust is None:
+            ranges, codes = simulate_scan(rig.world, R, p, rig.lidar_rng, self._lidar_cfg, self.first_step,
+                                          self.last_step)
+            return ranges, codes, {}
+        echo_field = dust if dust is not None else field_of(rig, always=True)
+        assert echo_field is not None
+        e = simulate_echo_scan(rig.world, R, p, rig.lidar_rng, self._lidar_cfg, self.first_step, self.last_step,
+                               dust=dust, t_s=t_s, aux_rng=echo_field.intensity_rng)
+        extra: dict[str, Any] = {}
+        if self._stream in ("ME", "NE"):
+            extra["intensities"] = e.intensities
+        if self._stream in ("ND", "NE"):
+            extra["echo_ranges_m"] = e.echo_ranges_m
+            if self._stream == "NE":
+                extra["echo_intensities"] = e.echo_intensities
+        return e.ranges_m, e.codes, extra
 
 
 class SimDrive:
