@@ -8,8 +8,9 @@ range from step to step, while a surface's lie on a continuous profile. Per step
 
 1. the first echo with ``a >= dust_max_reflectance`` is the surface (earlier echoes are dust);
 2. otherwise the last echo is taken only where it lies on a run of at least ``run_steps``
-   neighbouring steps whose chosen echoes chain (:func:`run_lengths`): grazing regolith far
-   out is weak, but continuous; a lone weak echo is dust and the step has no return.
+   neighbouring steps whose chosen echoes chain (:func:`run_lengths`) and is no fainter than
+   the darkest regolith (albedo 0.07) at 85 deg incidence: grazing regolith far out is weak,
+   but continuous; a lone weak echo is dust and the step has no return.
 
 Rejected first echoes become MEASUREMENT_ERROR, as the sensor marks an unreliable step. Scans
 without intensities cannot be judged and pass unchanged. Pure: no I/O, no clock.
@@ -31,6 +32,9 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 MAX_INCIDENCE_DEG = 85.0
+# The darkest regolith (lunar mare albedo): together with the incidence limit, the faintest
+# apparent reflectance a surface can have.
+SURFACE_MIN_REFLECTANCE = 0.07
 _MAX_SLOPE = math.tan(math.radians(MAX_INCIDENCE_DEG))
 
 
@@ -85,9 +89,9 @@ def run_lengths(values_m: FloatArray, tolerance_m: float, step_rad: float) -> In
     """For each step, how many consecutive steps its value chains with; 0 where there is no value.
 
     Neighbours chain when their ranges differ by at most ``tolerance_m`` (a surface seen near
-    normal incidence), or when the step continues its neighbour's range slope within twice that
-    (a surface seen obliquely: its range changes fast but steadily), both about 3.5-4 sigma of
-    the noise of range differences at 1 cm range noise. No surface is seen beyond
+    normal incidence: 3.5 sigma of the difference of two ranges with 1 cm noise), or when the
+    step continues its neighbour's range slope within twice that (a surface seen obliquely: its
+    range changes fast but steadily; 4 sigma of a second difference). No surface is seen beyond
     ``MAX_INCIDENCE_DEG``: a jump over ``tolerance_m + r * step_rad * tan(MAX_INCIDENCE_DEG)``
     never chains (dust near the sensor is scattered over a few decimetres, a surface is not).
     """
@@ -127,8 +131,11 @@ def classify(echo_ranges_m: FloatArray, echo_intensities: FloatArray, params: Ec
     rows = np.arange(n)
     value = np.where(pick >= 0, r[rows, np.maximum(pick, 0)], np.nan)
     weak = (pick >= 0) & ~any_strong
+    # Fainter than the darkest regolith at the steepest incidence: no surface at all.
+    faint = weak & (a[rows, np.maximum(pick, 0)] < SURFACE_MIN_REFLECTANCE * math.cos(math.radians(MAX_INCIDENCE_DEG)))
+    value[faint] = np.nan
     runs = run_lengths(value, params.run_tolerance_m, step_rad)
-    chosen = np.where(weak & (runs < params.run_steps), -1, pick).astype(np.intp)
+    chosen = np.where(faint | (weak & (runs < params.run_steps)), -1, pick).astype(np.intp)
     cols = np.arange(k)[None, :]
     limit = np.where(chosen >= 0, chosen, k)[:, None]  # echoes before the chosen one (all if none)
     dust = present & (cols < limit)

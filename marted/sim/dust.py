@@ -1,17 +1,17 @@
 """Airborne regolith dust raised by digging and dumping, and what it does to a LIDAR beam.
 
 While the rover digs or dumps, its scoop emits a Gaussian puff every ``emit_interval_s``; a puff
-drifts with a slow wind (its direction drawn from the mission seed), spreads by turbulent
-diffusion (``s^2 = s0^2 + 2 K age``) and settles (``exp(-age / settling_s)``); the puffs of a
-steady dig sum to ``density_per_m`` of extinction at the scoop. Along a beam the optical depth
-``tau(t)`` of Gaussian puffs is a sum of error functions. Beer-Lambert: the pulse first meets
-dust at depth ``E ~ Exp(1)``, so a dust echo comes back from ``tau^-1(E)`` with probability
-``1 - exp(-tau_surface)``; its apparent reflectance is that of a backscattering cloud,
+drifts with a slow wind (direction drawn from the mission seed), spreads by turbulent diffusion
+(``s^2 = s0^2 + 2 K age``) and settles (``exp(-age / settling_s)``); a steady dig sums to
+``density_per_m`` of extinction at the scoop. Along a beam the optical depth ``tau(t)`` of the
+puffs is a sum of error functions. Beer-Lambert: the pulse first meets dust where ``tau(t) = E``,
+``E ~ Exp(1)`` (drawn exactly, puff by puff), so a dust echo comes back with probability
+``1 - exp(-tau_surface)``. Its apparent reflectance is a backscattering cloud's,
 ``pi / (2 S) (1 - exp(-2 sigma dr))`` (lidar ratio S, range cell dr), times speckle and the
-two-way transmission, far weaker than a surface. The surface echo is dimmed by
+two-way transmission: far weaker than a surface. The surface echo is dimmed by
 ``exp(-2 tau_surface)`` and lost below ``min_transmission`` (a dense cloud occludes it).
-Fidelity: one dust echo per beam at most; no wind gusts or lofting by the wheels; the
-rover's own dig state comes from the mission (the simulator has no scoop).
+Fidelity: one dust echo per beam at most; no gusts, no dust from the wheels; the dig state
+comes from the mission (the simulator has no scoop).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import erf
+from scipy.special import erf, erfinv
 
 from marted.config import SimDustConfig
 
@@ -34,7 +34,6 @@ _STREAM_TAG = 0xD057
 # A puff beyond this many sigmas of a beam, or this faint, adds nothing measurable.
 _CUT_SIGMAS = 4.0
 _MIN_AMPLITUDE_PER_M = 1e-4
-_BISECTIONS = 14  # halvings of the beam to find where tau(t) reaches the drawn depth
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,6 +58,7 @@ class DustField:
         self._c0: list[tuple[float, float, float]] = []
         self._t0: list[float] = []
         self._last_emit_s = -math.inf
+        self._emitted: list[tuple[float, float, float]] = []
         self.puff_amount = cfg.density_per_m / self._steady_peak(cfg)
         self.dust_echoes = 0  # dust echoes put into scans
         self.occluded = 0  # surface echoes lost to dust
@@ -81,6 +81,11 @@ class DustField:
         self._c0.append((x_m + self.forward_m * math.cos(yaw_rad), y_m + self.forward_m * math.sin(yaw_rad),
                          floor_z_m + self.cfg.plume_height_m))
         self._t0.append(t_s)
+        self._emitted.append(self._c0[-1])
+
+    def emitted(self) -> list[tuple[float, float, float]]:
+        """Where every puff of the mission was emitted (arena frame), oldest first."""
+        return list(self._emitted)
 
     def puffs(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Centres (P x 3), sigmas (P) and peak extinctions (P, 1/m) of the puffs alive at ``t_s``."""
@@ -123,30 +128,38 @@ class DustField:
         b2 = np.maximum(np.sum(rel * rel, axis=1)[None, :] - tp * tp, 0.0)
         weight = a[None, :] * np.exp(-b2 / (2.0 * s[None, :] ** 2))  # peak extinction on the beam
         weight[(b2 > (_CUT_SIGMAS * s[None, :]) ** 2) | (weight < _MIN_AMPLITUDE_PER_M)] = 0.0
+        used = weight.any(axis=0)  # only the puffs some beam passes through
+        weight, tp, s = weight[:, used], tp[:, used], s[used]
         t_end = np.where(np.isfinite(t_surface_m), t_surface_m, 0.0)
-        tau = _depth(weight, tp, s, t_end)
-        seen = np.flatnonzero(tau > 1e-6)
-        if seen.size == 0:
+        # Per puff: tau_i(t) = A_i (erf((t - t_i) / (sqrt2 s_i)) + erf(t_i / (sqrt2 s_i))).
+        inv = 1.0 / (math.sqrt(2.0) * s[None, :])
+        amp = weight * math.sqrt(math.pi / 2.0) * s[None, :]
+        at0 = erf(tp * inv)
+        tau_i = amp * (erf((t_end[:, None] - tp) * inv) + at0)
+        tau = tau_i.sum(axis=1)
+        # The first interaction of a Poisson process of rate sum_i sigma_i(t) is the first of the
+        # independent per-puff ones; each puff's solves tau_i(t) = E_i ~ Exp(1) in closed form.
+        rows_i, cols_i = np.nonzero(tau_i > 1e-9)
+        if rows_i.size == 0:
             return DustBeams(tau, rng_m, refl)
-        e = self.rng.exponential(1.0, seen.size)
-        hit = e < tau[seen]
-        rows = seen[hit]
+        e_i = self.rng.exponential(1.0, rows_i.size)
+        event = e_i < tau_i[rows_i, cols_i]
+        rows_i, cols_i, e_i = rows_i[event], cols_i[event], e_i[event]
+        arg = np.clip(e_i / amp[rows_i, cols_i] - at0[rows_i, cols_i], -1.0 + 1e-15, 1.0 - 1e-15)
+        t_ev = tp[rows_i, cols_i] + math.sqrt(2.0) * s[cols_i] * erfinv(arg)
+        first = np.full(n, np.inf)
+        np.minimum.at(first, rows_i, t_ev)
+        rows = np.flatnonzero(np.isfinite(first))
         if rows.size:
-            # Invert the increasing tau(t) = E by bisection on [0, t_surface] (to about 1 mm).
+            t_d = np.clip(first[rows], 0.0, t_end[rows])
             w, tpr = weight[rows], tp[rows]
-            lo, hi = np.zeros(rows.size), t_end[rows].copy()
-            target = e[hit]
-            for _ in range(_BISECTIONS):
-                mid = 0.5 * (lo + hi)
-                below = _depth(w, tpr, s, mid) < target
-                lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
-            t_d = 0.5 * (lo + hi)
+            e_hit = _depth(w, tpr, s, t_d)  # the optical depth in front of the dust echo
             sigma = np.sum(w * np.exp(-(t_d[:, None] - tpr) ** 2 / (2.0 * s[None, :] ** 2)), axis=1)
             cfg = self.cfg
             cloud = math.pi / (2.0 * cfg.lidar_ratio_sr) * (1.0 - np.exp(-2.0 * sigma * cfg.range_cell_m))
             speckle = self.rng.gamma(cfg.speckle_cells, 1.0 / cfg.speckle_cells, rows.size)
             rng_m[rows] = t_d
-            refl[rows] = cloud * speckle * np.exp(-2.0 * e[hit])
+            refl[rows] = cloud * speckle * np.exp(-2.0 * e_hit)
         return DustBeams(tau, rng_m, refl)
 
 

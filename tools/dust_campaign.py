@@ -1,0 +1,178 @@
+#!/usr/bin/env python3
+"""Digging dust campaign (issue 17, dust): seeded missions with dust and surface echoes, with dust
+and the first echo only, and without dust.
+
+    .venv/bin/python tools/dust_campaign.py [--first-seed 0] [--seeds 20] [--jobs 2]
+        [--variants surface first none] [--density-per-m 1.5] [--out DIR] [--json FILE]
+
+Every variant runs ``configs/sim-dust.toml`` (the NE stream: every echo with its intensity) on
+the same seeds; ``none`` turns the dust off, ``first`` sets ``lidar.echo = "first"``. Per mission:
+success, cycles, collisions, the largest fix error against the truth, the dust echoes simulated
+and those the daemon saw and rejected, and false obstacles: detected obstacles (merged within
+0.2 m over the mission's sweeps) farther than 0.15 m from the edge of every true rock and
+crater; "in dust" are those within 2 m (about 3 plume sigmas) of a puff's drifting centre.
+Results are kept per mission under ``--out`` (a rerun skips missions already done).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "configs" / "sim-dust.toml"
+VARIANTS = ("surface", "first", "none")
+CLEARANCE_M = 0.15
+MERGE_M = 0.2
+DUST_REACH_M = 2.0
+STALL_WALL_S = 120.0
+
+
+def variant_config(variant: str, seed: int, density_per_m: float) -> Any:
+    from marted.config import load
+
+    base = load(CONFIG)
+    return base.with_updates(sim={"seed": seed, "dust": {"enabled": variant != "none", "density_per_m": density_per_m}},
+                             lidar={"echo": "first" if variant == "first" else "surface"},
+                             paths={"state_dir": str(REPO / "run" / "state"), "log_dir": str(REPO / "run" / "log")},
+                             can={"dbc_path": str(REPO / "configs" / "marted_drive.dbc")})
+
+
+def _false_obstacles(outcome: Any, puff_paths: list[tuple[float, float, float, float, float]]) -> dict[str, Any]:
+    world = outcome.rig.world
+    truth = [(r.x_m, r.y_m, r.diameter_m / 2.0) for r in world.rocks]
+    truth += [(c.x_m, c.y_m, c.diameter_m / 2.0 * 1.3) for c in world.craters]  # a rim reaches 1.3 radii
+    merged: list[tuple[str, float, float]] = []
+    for det in outcome.daemon.detections:
+        for o in det.obstacles:
+            if any(math.hypot(o.x_m - x, o.y_m - y) <= r + CLEARANCE_M for x, y, r in truth):
+                continue
+            if not any(k == o.kind and math.hypot(o.x_m - x, o.y_m - y) <= MERGE_M for k, x, y in merged):
+                merged.append((o.kind, o.x_m, o.y_m))
+
+    def in_dust(x: float, y: float) -> bool:
+        for x0, y0, vx, vy, life_s in puff_paths:
+            # Nearest point of the puff's straight drift path over its airborne life.
+            v2 = vx * vx + vy * vy
+            a = 0.0 if v2 == 0 else max(0.0, min(life_s, ((x - x0) * vx + (y - y0) * vy) / v2))
+            if math.hypot(x - x0 - a * vx, y - y0 - a * vy) <= DUST_REACH_M:
+                return True
+        return False
+
+    return {"false_obstacles": len(merged), "false_in_dust": sum(in_dust(x, y) for _, x, y in merged),
+            "false_at": [[k, round(x, 2), round(y, 2)] for k, x, y in merged]}
+
+
+def run_one(variant: str, seed: int, density_per_m: float) -> dict[str, Any]:
+    """One mission, scored (runs in a worker process)."""
+    from marted import clock, logsetup
+    from marted.sim import dust as dust_mod
+    from marted.simrun import run_mission
+
+    logsetup.configure("error", "console")
+    config = variant_config(variant, seed, density_per_m)
+    wall0 = time.perf_counter()
+    try:
+        outcome = clock.run(run_mission(config), virtual=True, stall_wall_s=STALL_WALL_S)
+    except Exception as err:  # one mission's failure is a result, not the campaign's end
+        return {"variant": variant, "seed": seed, "success": False, "error": f"{type(err).__name__}: {err}",
+                "wall_s": round(time.perf_counter() - wall0, 1)}
+    s = outcome.summary
+    field = dust_mod.field_of(outcome.rig)
+    paths: list[tuple[float, float, float, float, float]] = []
+    simulated = occluded = 0
+    if field is not None:
+        life_s = 3.0 * field.cfg.settling_s
+        paths = [(c[0], c[1], float(field.drift_m_s[0]), float(field.drift_m_s[1]), life_s)
+                 for c in field.emitted()]
+        simulated, occluded = field.dust_echoes, field.occluded
+    out = {"variant": variant, "seed": seed, "success": bool(s["success"]), "cycles": s["cycles"],
+           "collisions": s["collisions"], "max_fix_error_m": s["max_localization_error_m"],
+           "fixes": s["fixes"], "fixes_rejected": s["fixes_rejected"], "sweeps": s["sweeps"],
+           "dust_echoes_simulated": simulated, "surface_echoes_occluded": occluded,
+           "dust_echoes_seen": s["dust_echoes_seen"], "dust_echoes_rejected": s["dust_echoes_rejected"],
+           "ended": s["ended"], "wall_s": round(time.perf_counter() - wall0, 1)}
+    out.update(_false_obstacles(outcome, paths))
+    return out
+
+
+def _table(results: list[dict[str, Any]], variants: list[str]) -> str:
+    lines = [f"{'variant':8} {'missions':>8} {'success':>8} {'cycles':>7} {'collis.':>7} {'max fix mm':>10} "
+             f"{'false obst.':>11} {'in dust':>7} {'dust sim.':>9} {'seen':>8} {'rejected':>8}"]
+    for v in variants:
+        rs = [r for r in results if r["variant"] == v]
+        ok = [r for r in rs if "error" not in r]
+        fix = [r["max_fix_error_m"] for r in ok if isinstance(r["max_fix_error_m"], float)
+               and math.isfinite(r["max_fix_error_m"])]
+        def total(key: str, rows: list[dict[str, Any]] = rs) -> int:
+            return sum(int(r.get(key, 0)) for r in rows)
+
+        lines.append(f"{v:8} {len(rs):8d} {total('success'):8d} {total('cycles'):7d} {total('collisions'):7d} "
+                     f"{1000 * max(fix, default=math.nan):10.1f} {total('false_obstacles'):11d} "
+                     f"{total('false_in_dust'):7d} {total('dust_echoes_simulated'):9d} "
+                     f"{total('dust_echoes_seen'):8d} {total('dust_echoes_rejected'):8d}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, default=20, help="missions per variant (seeds first..first+N-1)")
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--density-per-m", type=float, default=1.5, help="sim.dust.density_per_m")
+    p.add_argument("--out", default="run/dust_campaign", metavar="DIR")
+    p.add_argument("--json", metavar="FILE", help="also write every mission's result here")
+    args = p.parse_args(argv)
+    problems = []
+    if not 0 <= args.first_seed <= 2**62:
+        problems.append(f"--first-seed must be within 0..2^62 (got {args.first_seed})")
+    if not 1 <= args.seeds <= 10_000:
+        problems.append(f"--seeds must be within 1..10000 (got {args.seeds})")
+    if not 1 <= args.jobs <= 64:
+        problems.append(f"--jobs must be within 1..64 (got {args.jobs})")
+    if not (math.isfinite(args.density_per_m) and 0 <= args.density_per_m <= 20):
+        problems.append(f"--density-per-m must be within 0..20 (got {args.density_per_m})")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        problems.append(f"--out {out}: exists and is not a directory")
+    if problems:
+        print(f"dust_campaign: {problems[0]}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    results: list[dict[str, Any]] = []
+    todo = []
+    for v in args.variants:
+        for seed in seeds:
+            f = out / f"{v}-d{args.density_per_m:g}-seed{seed:04d}.json"
+            if f.is_file():
+                results.append(json.loads(f.read_text(encoding="utf-8")))
+            else:
+                todo.append((v, seed, f))
+    t0 = time.monotonic()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        futures = {pool.submit(run_one, v, seed, args.density_per_m): f for v, seed, f in todo}
+        for k, fut in enumerate(as_completed(futures), 1):
+            r = fut.result()
+            futures[fut].write_text(json.dumps(r) + "\n", encoding="utf-8")
+            results.append(r)
+            print(f"[{k}/{len(todo)} {time.monotonic() - t0:.0f} s] {r['variant']} seed {r['seed']}: "
+                  f"success {r['success']} cycles {r.get('cycles')} false {r.get('false_obstacles')} "
+                  f"fix {r.get('max_fix_error_m')} {r.get('error', '')}", flush=True)
+    results.sort(key=lambda r: (VARIANTS.index(r["variant"]), r["seed"]))
+    print(f"seeds {seeds.start}..{seeds.stop - 1}, dust density {args.density_per_m:g} /m")
+    print(_table(results, args.variants))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
