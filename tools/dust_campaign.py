@@ -3,7 +3,7 @@
 and the first echo only, and without dust.
 
     .venv/bin/python tools/dust_campaign.py [--first-seed 0] [--seeds 20] [--jobs 2]
-        [--variants surface first none] [--density-per-m 1.5] [--out DIR] [--json FILE]
+        [--variants surface first none] [--density-per-m 1.5] [--duration-s S] [--out DIR] [--json FILE]
 
 Every variant runs ``configs/sim-dust.toml`` (the NE stream: every echo with its intensity) on
 the same seeds; ``none`` turns the dust off, ``first`` sets ``lidar.echo = "first"``. Per mission:
@@ -34,10 +34,12 @@ DUST_REACH_M = 2.0
 STALL_WALL_S = 120.0
 
 
-def variant_config(variant: str, seed: int, density_per_m: float) -> Any:
+def variant_config(variant: str, seed: int, density_per_m: float, duration_s: float | None = None) -> Any:
     from marted.config import load
 
     base = load(CONFIG)
+    if duration_s is not None:
+        base = base.with_updates(mission={"duration_s": duration_s})
     return base.with_updates(sim={"seed": seed, "dust": {"enabled": variant != "none", "density_per_m": density_per_m}},
                              lidar={"echo": "first" if variant == "first" else "surface"},
                              paths={"state_dir": str(REPO / "run" / "state"), "log_dir": str(REPO / "run" / "log")},
@@ -69,14 +71,14 @@ def _false_obstacles(outcome: Any, puff_paths: list[tuple[float, float, float, f
             "false_at": [[k, round(x, 2), round(y, 2)] for k, x, y in merged]}
 
 
-def run_one(variant: str, seed: int, density_per_m: float) -> dict[str, Any]:
+def run_one(variant: str, seed: int, density_per_m: float, duration_s: float | None = None) -> dict[str, Any]:
     """One mission, scored (runs in a worker process)."""
     from marted import clock, logsetup
     from marted.sim import dust as dust_mod
     from marted.simrun import run_mission
 
     logsetup.configure("error", "console")
-    config = variant_config(variant, seed, density_per_m)
+    config = variant_config(variant, seed, density_per_m, duration_s)
     wall0 = time.perf_counter()
     try:
         outcome = clock.run(run_mission(config), virtual=True, stall_wall_s=STALL_WALL_S)
@@ -127,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     p.add_argument("--density-per-m", type=float, default=1.5, help="sim.dust.density_per_m")
+    p.add_argument("--duration-s", type=float, default=None, help="mission length (default: mission.duration_s)")
     p.add_argument("--out", default="run/dust_campaign", metavar="DIR")
     p.add_argument("--json", metavar="FILE", help="also write every mission's result here")
     args = p.parse_args(argv)
@@ -137,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         problems.append(f"--seeds must be within 1..10000 (got {args.seeds})")
     if not 1 <= args.jobs <= 64:
         problems.append(f"--jobs must be within 1..64 (got {args.jobs})")
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and 1 <= args.duration_s <= 86_400):
+        problems.append(f"--duration-s must be within 1..86400 (got {args.duration_s})")
     if not (math.isfinite(args.density_per_m) and 0 <= args.density_per_m <= 20):
         problems.append(f"--density-per-m must be within 0..20 (got {args.density_per_m})")
     out = Path(args.out)
@@ -149,16 +154,17 @@ def main(argv: list[str] | None = None) -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results: list[dict[str, Any]] = []
     todo = []
-    for v in args.variants:
-        for seed in seeds:
-            f = out / f"{v}-d{args.density_per_m:g}-seed{seed:04d}.json"
+    tag = f"d{args.density_per_m:g}" + (f"-t{args.duration_s:g}" if args.duration_s is not None else "")
+    for seed in seeds:  # seed by seed: a campaign cut short still compares the variants
+        for v in args.variants:
+            f = out / f"{v}-{tag}-seed{seed:04d}.json"
             if f.is_file():
                 results.append(json.loads(f.read_text(encoding="utf-8")))
             else:
                 todo.append((v, seed, f))
     t0 = time.monotonic()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {pool.submit(run_one, v, seed, args.density_per_m): f for v, seed, f in todo}
+        futures = {pool.submit(run_one, v, seed, args.density_per_m, args.duration_s): f for v, seed, f in todo}
         for k, fut in enumerate(as_completed(futures), 1):
             r = fut.result()
             futures[fut].write_text(json.dumps(r) + "\n", encoding="utf-8")
@@ -167,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"success {r['success']} cycles {r.get('cycles')} false {r.get('false_obstacles')} "
                   f"fix {r.get('max_fix_error_m')} {r.get('error', '')}", flush=True)
     results.sort(key=lambda r: (VARIANTS.index(r["variant"]), r["seed"]))
-    print(f"seeds {seeds.start}..{seeds.stop - 1}, dust density {args.density_per_m:g} /m")
+    length = f"{args.duration_s:g} s" if args.duration_s is not None else "full-length"
+    print(f"seeds {seeds.start}..{seeds.stop - 1}, {length} missions, dust density {args.density_per_m:g} /m")
     print(_table(results, args.variants))
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
