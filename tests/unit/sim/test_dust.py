@@ -100,3 +100,14 @@ def test_same_seed_and_history_same_dust_and_off_means_no_field() -> None:
     ref = weakref.ref(on)
     del on
     assert ref() is None  # the field does not keep its rig alive
+
+
+def test_the_dust_config_turns_dust_and_the_multi_echo_stream_on() -> None:
+    from pathlib import Path
+
+    from marted.config import load
+
+    config = load(Path(__file__).resolve().parents[3] / "configs" / "sim-dust.toml")
+    assert config.sim.dust.enabled and config.sim.dust.density_per_m > 0
+    assert config.lidar.stream_command == "NE" and config.lidar.echo == "surface"
+    assert not Config().sim.dust.enabled  # off unless asked for
