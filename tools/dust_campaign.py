@@ -3,7 +3,8 @@
 and the first echo only, and without dust.
 
     .venv/bin/python tools/dust_campaign.py [--first-seed 0] [--seeds 20] [--jobs 2]
-        [--variants surface first none] [--density-per-m 1.5] [--duration-s S] [--out DIR] [--json FILE]
+        [--variants surface first none] [--density-per-m 1.5] [--duration-s S] [--truth]
+        [--out DIR] [--json FILE]
 
 Every variant runs ``configs/sim-dust.toml`` (the NE stream: every echo with its intensity) on
 the same seeds; ``none`` turns the dust off, ``first`` sets ``lidar.echo = "first"``. Per mission:
@@ -11,7 +12,9 @@ success, cycles, collisions, the largest fix error against the truth, the dust e
 and those the daemon saw and rejected, and false obstacles: detected obstacles (merged within
 0.2 m over the mission's sweeps) farther than 0.15 m from the edge of every true rock and
 crater; "in dust" are those within 2 m (about 3 plume sigmas) of a puff's drifting centre.
-Results are kept per mission under ``--out`` (a rerun skips missions already done).
+With ``--truth`` every scan's echo choice is also scored against the simulator's truth (dust
+echoes taken as surface, surface steps left without a return). Results are kept per mission
+under ``--out`` (a rerun skips missions already done).
 """
 
 from __future__ import annotations
@@ -71,13 +74,72 @@ def _false_obstacles(outcome: Any, puff_paths: list[tuple[float, float, float, f
             "false_at": [[k, round(x, 2), round(y, 2)] for k, x, y in merged]}
 
 
-def run_one(variant: str, seed: int, density_per_m: float, duration_s: float | None = None) -> dict[str, Any]:
+class _EchoTruth:
+    """Scores the daemon's echo choice against the simulator's truth of which echo is dust: the
+    simulated scans' truth is kept by scan time and looked up when the scan reaches the filter.
+    The hooks go in once per worker process and feed whichever scorer is current."""
+
+    current: _EchoTruth | None = None
+    _installed = False
+
+    def __init__(self) -> None:
+        self.by_t: dict[float, Any] = {}
+        self.counts = {"dust_taken_as_surface": 0, "dust_echoes_filtered": 0, "surface_steps_dropped": 0,
+                       "surface_steps_filtered": 0}
+        _EchoTruth.current = self
+        if not _EchoTruth._installed:
+            _EchoTruth._install()
+
+    @staticmethod
+    def _install() -> None:
+        import numpy as np
+
+        from marted.perception import echo
+        from marted.sim import lidar_model
+
+        _EchoTruth._installed = True
+        simulate, call = lidar_model.simulate_echo_scan, echo.EchoFilter.__call__
+
+        def simulate_and_keep(*args: Any, **kwargs: Any) -> Any:
+            e = simulate(*args, **kwargs)
+            if _EchoTruth.current is not None:
+                _EchoTruth.current.by_t[round(float(kwargs.get("t_s", 0.0)), 6)] = e.echo_is_dust
+            return e
+
+        def call_and_score(filt: Any, scan: Any) -> Any:
+            me = _EchoTruth.current
+            truth = me.by_t.pop(round(scan.t_s, 6), None) if me is not None else None
+            _, choice = echo.surface_scan(scan, filt.params)
+            if me is not None and truth is not None and choice is not None and scan.echo_ranges_m is not None:
+                present = np.isfinite(scan.echo_ranges_m)
+                kept = np.zeros_like(present)
+                if filt.mode == "first":
+                    kept[:, 0] = present[:, 0]
+                else:
+                    rows = np.flatnonzero(choice.chosen >= 0)
+                    kept[rows, choice.chosen[rows]] = True
+                c = me.counts
+                c["dust_taken_as_surface"] += int((kept & truth).sum())
+                c["dust_echoes_filtered"] += int((present & truth).sum())
+                # Steps with a surface echo that end up with none.
+                had = (present & ~truth).any(axis=1)
+                c["surface_steps_dropped"] += int((had & ~(kept & ~truth).any(axis=1)).sum())
+                c["surface_steps_filtered"] += int(had.sum())
+            return call(filt, scan)
+
+        setattr(lidar_model, "simulate_echo_scan", simulate_and_keep)  # noqa: B010 (a measuring hook)
+        setattr(echo.EchoFilter, "__call__", call_and_score)  # noqa: B010
+
+
+def run_one(variant: str, seed: int, density_per_m: float, duration_s: float | None = None,
+            truth: bool = False) -> dict[str, Any]:
     """One mission, scored (runs in a worker process)."""
     from marted import clock, logsetup
     from marted.sim import dust as dust_mod
     from marted.simrun import run_mission
 
     logsetup.configure("error", "console")
+    scorer = _EchoTruth() if truth else None
     config = variant_config(variant, seed, density_per_m, duration_s)
     wall0 = time.perf_counter()
     try:
@@ -101,6 +163,8 @@ def run_one(variant: str, seed: int, density_per_m: float, duration_s: float | N
            "dust_echoes_seen": s["dust_echoes_seen"], "dust_echoes_rejected": s["dust_echoes_rejected"],
            "ended": s["ended"], "wall_s": round(time.perf_counter() - wall0, 1)}
     out.update(_false_obstacles(outcome, paths))
+    if scorer is not None:
+        out.update(scorer.counts)
     return out
 
 
@@ -130,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     p.add_argument("--density-per-m", type=float, default=1.5, help="sim.dust.density_per_m")
     p.add_argument("--duration-s", type=float, default=None, help="mission length (default: mission.duration_s)")
+    p.add_argument("--truth", action="store_true",
+                   help="also score every echo choice against the simulator's truth (dust taken as surface)")
     p.add_argument("--out", default="run/dust_campaign", metavar="DIR")
     p.add_argument("--json", metavar="FILE", help="also write every mission's result here")
     args = p.parse_args(argv)
@@ -154,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results: list[dict[str, Any]] = []
     todo = []
-    tag = f"d{args.density_per_m:g}" + (f"-t{args.duration_s:g}" if args.duration_s is not None else "")
+    tag = (f"d{args.density_per_m:g}" + (f"-t{args.duration_s:g}" if args.duration_s is not None else "")
+           + ("-truth" if args.truth else ""))
     for seed in seeds:  # seed by seed: a campaign cut short still compares the variants
         for v in args.variants:
             f = out / f"{v}-{tag}-seed{seed:04d}.json"
@@ -164,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
                 todo.append((v, seed, f))
     t0 = time.monotonic()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {pool.submit(run_one, v, seed, args.density_per_m, args.duration_s): f for v, seed, f in todo}
+        futures = {pool.submit(run_one, v, seed, args.density_per_m, args.duration_s, args.truth): f
+                   for v, seed, f in todo}
         for k, fut in enumerate(as_completed(futures), 1):
             r = fut.result()
             futures[fut].write_text(json.dumps(r) + "\n", encoding="utf-8")
