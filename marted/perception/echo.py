@@ -1,19 +1,18 @@
-"""Which echo of a UTM-30LX-EW step belongs to a surface: seeing through airborne dust.
+"""Which echo of a UTM-30LX-EW step belongs to a surface: seeing through the dust of digging.
 
-A surface returns ``I = I1 * rho * cos(incidence) / max(r, r_near)^2``, so its apparent
-reflectance ``a = I * max(r, r_near)^2 / I1`` is ``rho * cos(incidence)``. A dust cloud is a
-volume backscatterer: however thick, its apparent reflectance stays below ``pi / (2 S)`` (lidar
-ratio S >= 40 sr for mineral dust, so below 0.04), and its echoes come early and scattered in
-range from step to step, while a surface's lie on a continuous profile. Per step:
+Thesis 4.2: dust is suspended during operation, and stray points are left to Euclidean
+clustering; here they are dropped before. A surface's apparent reflectance ``a = I max(r,
+r_near)^2 / I1`` is ``rho cos(incidence)``; a dust cloud, however thick, stays below ``pi / (2 S)``
+(lidar ratio S >= 40 sr for mineral dust: 0.04), comes early, and scatters in range from step
+to step, while a surface lies on a continuous profile. Per step:
 
 1. the first echo with ``a >= dust_max_reflectance`` is the surface (earlier echoes are dust);
-2. otherwise the last echo is taken only where it lies on a run of at least ``run_steps``
-   neighbouring steps whose chosen echoes chain (:func:`run_lengths`) and is no fainter than
-   the darkest regolith (albedo 0.07) at 85 deg incidence: grazing regolith far out is weak,
-   but continuous; a lone weak echo is dust and the step has no return.
+2. otherwise the last echo, if on a run of ``run_steps`` chained steps (:func:`run_lengths`) and
+   no fainter than the darkest regolith (albedo 0.07) at 85 deg: grazing regolith far out is
+   weak but continuous; a lone weak echo is dust and the step has no return.
 
-Rejected first echoes become MEASUREMENT_ERROR, as the sensor marks an unreliable step. Scans
-without intensities cannot be judged and pass unchanged. Pure: no I/O, no clock.
+Rejected first echoes become MEASUREMENT_ERROR. Scans without intensities pass unchanged.
+Pure: no I/O, no clock.
 """
 
 from __future__ import annotations

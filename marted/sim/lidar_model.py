@@ -1,20 +1,19 @@
 """The Hokuyo UTM-30LX-EW as a measurement model: sensor pose, beam geometry, ranges, intensity, echoes.
 
-Step geometry per hardware.md section 2: 1081 steps (0..1080), step ``i`` at angle
-``(i - 540) * 2*pi/1440`` counter-clockwise about the sensor z axis, step 540 along sensor x.
-A beam is cast in 3D (:mod:`marted.sim.raycast`) from the sensor pose: body pose
-``R_body = Rz(yaw) Ry(pitch) Rx(roll)`` on the ground, the mount offset ``(lidar_forward_m, 0,
-lidar_height_m)``, then the gimbal ``Rx(gimbal_roll) Ry(gimbal_pitch)`` (positive pitch: beam down).
+Steps per hardware.md section 2: 1081 (0..1080), step ``i`` at ``(i - 540) * 2*pi/1440``
+counter-clockwise about the sensor z axis. A beam is cast in 3D (:mod:`marted.sim.raycast`) from
+the sensor pose: body ``Rz(yaw) Ry(pitch) Rx(roll)`` on the ground, the mount offset
+``(lidar_forward_m, 0, lidar_height_m)``, the gimbal ``Rx(roll) Ry(pitch)`` (positive pitch: down).
 
 Ranges: the true distance plus Gaussian noise of ``range_noise_m``; below ``min_range_m`` TOO_NEAR,
 nothing within ``max_range_m`` NO_OBJECT; ``dust_dropout`` is the older independent per-beam dust
 (lost beams, some short spurious returns). :func:`simulate_echo_scan` adds what the EW variant
 reports: intensity ``I1 * rho * cos(incidence) / max(r, r_near)^2`` (Lambertian, regolith or
 structure reflectance, relative noise) and up to 3 echoes a step, nearest first, with the dust
-of :mod:`marted.sim.dust` (an early weak echo; a surface dimmed or lost behind it).
-Fidelity: the 25 ms sweep is instantaneous (no motion skew); no beam divergence, mixed pixels,
-range bias with distance or reflectivity, or sunlight.
+of :mod:`marted.sim.dust` (an early weak echo; a surface dimmed or lost behind it). Fidelity:
+instantaneous sweep; no beam divergence, mixed pixels, range bias or sunlight.
 """
+
 from __future__ import annotations
 
 import math
