@@ -11,7 +11,8 @@ the same seeds; ``none`` turns the dust off, ``first`` sets ``lidar.echo = "firs
 success, cycles, collisions, the largest fix error against the truth, the dust echoes simulated
 and those the daemon saw and rejected, and false obstacles: detected obstacles (merged within
 0.2 m over the mission's sweeps) farther than 0.15 m from the edge of every true rock and
-crater; "in dust" are those within 2 m (about 3 plume sigmas) of a puff's drifting centre.
+crater; "in dust" are those within 2 m (about 3 plume sigmas) of a puff's drifting centre, "not
+w/o dust" those the same seed without dust (when it ran) does not have.
 With ``--truth`` every scan's echo choice is also scored against the simulator's truth (dust
 echoes taken as surface, surface steps left without a return). Results are kept per mission
 under ``--out`` (a rerun skips missions already done).
@@ -168,20 +169,35 @@ def run_one(variant: str, seed: int, density_per_m: float, duration_s: float | N
     return out
 
 
+def _new_false(results: list[dict[str, Any]]) -> None:
+    """Per mission with dust: its false obstacles that the same seed without dust does not have
+    (same kind within MERGE_M), as ``false_not_without_dust`` (None when that seed did not run)."""
+    clean = {r["seed"]: r.get("false_at", []) for r in results if r["variant"] == "none"}
+    for r in results:
+        if r["variant"] == "none" or r["seed"] not in clean:
+            r["false_not_without_dust"] = None
+            continue
+        r["false_not_without_dust"] = sum(
+            not any(k == k0 and math.hypot(x - x0, y - y0) <= MERGE_M for k0, x0, y0 in clean[r["seed"]])
+            for k, x, y in r.get("false_at", []))
+
+
 def _table(results: list[dict[str, Any]], variants: list[str]) -> str:
+    _new_false(results)
     lines = [f"{'variant':8} {'missions':>8} {'success':>8} {'cycles':>7} {'collis.':>7} {'max fix mm':>10} "
-             f"{'false obst.':>11} {'in dust':>7} {'dust sim.':>9} {'seen':>8} {'rejected':>8}"]
+             f"{'false obst.':>11} {'in dust':>7} {'not w/o dust':>12} {'dust sim.':>9} {'seen':>8} {'rejected':>8}"]
     for v in variants:
         rs = [r for r in results if r["variant"] == v]
         ok = [r for r in rs if "error" not in r]
         fix = [r["max_fix_error_m"] for r in ok if isinstance(r["max_fix_error_m"], float)
                and math.isfinite(r["max_fix_error_m"])]
         def total(key: str, rows: list[dict[str, Any]] = rs) -> int:
-            return sum(int(r.get(key, 0)) for r in rows)
+            return sum(int(r.get(key) or 0) for r in rows)
 
         lines.append(f"{v:8} {len(rs):8d} {total('success'):8d} {total('cycles'):7d} {total('collisions'):7d} "
                      f"{1000 * max(fix, default=math.nan):10.1f} {total('false_obstacles'):11d} "
-                     f"{total('false_in_dust'):7d} {total('dust_echoes_simulated'):9d} "
+                     f"{total('false_in_dust'):7d} {total('false_not_without_dust'):12d} "
+                     f"{total('dust_echoes_simulated'):9d} "
                      f"{total('dust_echoes_seen'):8d} {total('dust_echoes_rejected'):8d}")
     return "\n".join(lines)
 
