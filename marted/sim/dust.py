@@ -17,6 +17,7 @@ comes from the mission (the simulator has no scoop).
 from __future__ import annotations
 
 import math
+import threading
 import weakref
 from dataclasses import dataclass
 from typing import Any
@@ -59,6 +60,8 @@ class DustField:
         self._t0: list[float] = []
         self._last_emit_s = -math.inf
         self._emitted: list[tuple[float, float, float]] = []
+        # On the wall clock scans are cast beside the loop (an executor thread) while the loop notes.
+        self._lock = threading.Lock()
         self.puff_amount = cfg.density_per_m / self._steady_peak(cfg)
         self.dust_echoes = 0  # dust echoes put into scans
         self.occluded = 0  # surface echoes lost to dust
@@ -78,17 +81,24 @@ class DustField:
         if t_s < self._last_emit_s + self.cfg.emit_interval_s - 1e-9:
             return
         self._last_emit_s = t_s
-        self._c0.append((x_m + self.forward_m * math.cos(yaw_rad), y_m + self.forward_m * math.sin(yaw_rad),
-                         floor_z_m + self.cfg.plume_height_m))
-        self._t0.append(t_s)
-        self._emitted.append(self._c0[-1])
+        centre = (x_m + self.forward_m * math.cos(yaw_rad), y_m + self.forward_m * math.sin(yaw_rad),
+                  floor_z_m + self.cfg.plume_height_m)
+        with self._lock:
+            self._c0.append(centre)
+            self._t0.append(t_s)
+            self._emitted.append(centre)
 
     def emitted(self) -> list[tuple[float, float, float]]:
         """Where every puff of the mission was emitted (arena frame), oldest first."""
-        return list(self._emitted)
+        with self._lock:
+            return list(self._emitted)
 
     def puffs(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Centres (P x 3), sigmas (P) and peak extinctions (P, 1/m) of the puffs alive at ``t_s``."""
+        with self._lock:
+            return self._puffs(t_s)
+
+    def _puffs(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         if not self._t0:
             return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
         t0 = np.asarray(self._t0)
