@@ -194,9 +194,12 @@ def _table(results: list[dict[str, Any]], variants: list[str]) -> str:
         def total(key: str, rows: list[dict[str, Any]] = rs) -> int:
             return sum(int(r.get(key) or 0) for r in rows)
 
+        compared = [r for r in rs if r.get("false_not_without_dust") is not None]
+        # "-": no mission of this variant has its seed run without dust to compare with.
+        new_false = str(total("false_not_without_dust", compared)) if compared else "-"
         lines.append(f"{v:8} {len(rs):8d} {total('success'):8d} {total('cycles'):7d} {total('collisions'):7d} "
                      f"{1000 * max(fix, default=math.nan):10.1f} {total('false_obstacles'):11d} "
-                     f"{total('false_in_dust'):7d} {total('false_not_without_dust'):12d} "
+                     f"{total('false_in_dust'):7d} {new_false:>12} "
                      f"{total('dust_echoes_simulated'):9d} "
                      f"{total('dust_echoes_seen'):8d} {total('dust_echoes_rejected'):8d}")
     return "\n".join(lines)
