@@ -22,6 +22,7 @@ from marted.localization.matching import Fix, Localizer, PosePrior
 from marted.localization.tracker import FixDecision, PoseTracker
 from marted.messages import Attitude, ImuSample, LidarScan, OccupancyGrid, Pose2D, Waypoint, WheelOdometry
 from marted.perception.detect import detect_sweep
+from marted.perception.echo import EchoFilter
 from marted.perception.grid import MapFusion, arena_grid
 from marted.perception.result import Detection, Region, arena_region
 from marted.perception.sweep import BodyPose, Sweep, assemble_sweep, pose_interpolator
@@ -56,6 +57,7 @@ class Estimator:
         self.attitudes: deque[Attitude] = deque(maxlen=HISTORY)
         self.calibration: zeroing.Calibration | None = None
         self.imu_rejected = 0
+        self.echo_filter = EchoFilter(config.lidar)  # surface echoes through dust (lidar.echo)
         self.localizer = Localizer(config.rover, config.arena, config.localization)
         self.tracker = PoseTracker(config.rover, config.localization)
         self.poses: deque[Pose2D] = deque(maxlen=HISTORY)
@@ -97,6 +99,11 @@ class Estimator:
     @property
     def body_rate_rad_s(self) -> tuple[float, float, float] | None:
         return self.ahrs_state.rate_rad_s if self.ahrs_state is not None else None
+
+    # ------------------------------------------------------------------ scans
+    def surface_scan(self, scan: LidarScan) -> LidarScan:
+        """The scan with each step's surface echo (dust echoes dropped, counted in ``echo_filter``)."""
+        return self.echo_filter(scan)
 
     # ------------------------------------------------------------------ pose
     def on_odometry(self, odom: WheelOdometry) -> bool:

@@ -170,7 +170,8 @@ class DeviceSteps:
             self.gimbal_history.record(self.devices.gimbal.state())
             roll_rad, pitch_rad = self.gimbal_history.at(scan.t_s)
             scan = replace(scan, gimbal_roll_rad=roll_rad, gimbal_pitch_rad=pitch_rad, gimbal_known=True)
-        self.bus.publish(topics.SCAN, scan)
+        scan = self.core.surface_scan(scan)  # the echo of each step that belongs to a surface
+        self.bus.publish(topics.SCAN, scan)  # what the estimator takes (replay redoes it from this)
         self.scan_wanted -= 1
         self.scan_queue.put_nowait(scan)
 

@@ -9,7 +9,7 @@ from marted.config import Config, ConfigError, load
 REPO = Path(__file__).resolve().parents[3]
 
 
-@pytest.mark.parametrize("name", ["sim.toml", "rover.toml"])
+@pytest.mark.parametrize("name", ["sim.toml", "rover.toml", "sim-dust.toml"])
 def test_shipped_configs_load(name: str) -> None:
     config = load(REPO / "configs" / name)
     assert config.rover.lidar_height_m == pytest.approx(0.35)

@@ -49,7 +49,7 @@ KNOWN_LONG_MODULES: dict[str, int] = {
     "drivers/hokuyo/emulator.py": 947,
     "marted/bench/cases_perception.py": 472,
     "marted/campaign.py": 519,
-    "marted/config.py": 792,
+    "marted/config.py": 833,
     "marted/io/recorder.py": 447,
     "marted/perception/detect.py": 844,
     "marted/perception/ground.py": 430,
@@ -66,7 +66,6 @@ KNOWN_LONG_DOCSTRINGS: dict[str, int] = {
     "marted/localization/tracker.py": 17,
     "marted/operator/protocol.py": 16,
     "marted/perception/detect.py": 54,
-    "marted/sim/lidar_model.py": 20,
     "marted/sim/raycast.py": 20,
 }
 

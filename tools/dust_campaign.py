@@ -1,0 +1,272 @@
+#!/usr/bin/env python3
+"""Digging dust campaign (issue 17, dust): seeded missions with dust and surface echoes, with dust
+and the first echo only, and without dust.
+
+    .venv/bin/python tools/dust_campaign.py [--first-seed 0] [--seeds 20] [--jobs 2]
+        [--variants surface first none] [--density-per-m 1.5] [--duration-s S] [--truth]
+        [--out DIR] [--json FILE]
+
+Every variant runs ``configs/sim-dust.toml`` (the NE stream: every echo with its intensity) on
+the same seeds; ``none`` turns the dust off, ``first`` sets ``lidar.echo = "first"``. Per mission:
+success, cycles, collisions, the largest fix error against the truth, the dust echoes simulated
+and those the daemon saw and rejected, and false obstacles: detected obstacles (merged within
+0.2 m over the mission's sweeps) farther than 0.15 m from the edge of every true rock and
+crater; "in dust" are those within 2 m (about 3 plume sigmas) of a puff's drifting centre, "not
+w/o dust" those the same seed without dust (when it ran) does not have.
+With ``--truth`` every scan's echo choice is also scored against the simulator's truth (dust
+echoes taken as surface, surface steps left without a return). Results are kept per mission
+under ``--out`` (a rerun skips missions already done).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "configs" / "sim-dust.toml"
+VARIANTS = ("surface", "first", "none")
+CLEARANCE_M = 0.15
+MERGE_M = 0.2
+DUST_REACH_M = 2.0
+STALL_WALL_S = 120.0
+
+
+def variant_config(variant: str, seed: int, density_per_m: float, duration_s: float | None = None) -> Any:
+    from marted.config import load
+
+    base = load(CONFIG)
+    if duration_s is not None:
+        base = base.with_updates(mission={"duration_s": duration_s})
+    return base.with_updates(sim={"seed": seed, "dust": {"enabled": variant != "none", "density_per_m": density_per_m}},
+                             lidar={"echo": "first" if variant == "first" else "surface"},
+                             paths={"state_dir": str(REPO / "run" / "state"), "log_dir": str(REPO / "run" / "log")},
+                             can={"dbc_path": str(REPO / "configs" / "marted_drive.dbc")})
+
+
+def _false_obstacles(outcome: Any, puff_paths: list[tuple[float, float, float, float, float]]) -> dict[str, Any]:
+    world = outcome.rig.world
+    truth = [(r.x_m, r.y_m, r.diameter_m / 2.0) for r in world.rocks]
+    truth += [(c.x_m, c.y_m, c.diameter_m / 2.0 * 1.3) for c in world.craters]  # a rim reaches 1.3 radii
+    merged: list[tuple[str, float, float]] = []
+    for det in outcome.daemon.detections:
+        for o in det.obstacles:
+            if any(math.hypot(o.x_m - x, o.y_m - y) <= r + CLEARANCE_M for x, y, r in truth):
+                continue
+            if not any(k == o.kind and math.hypot(o.x_m - x, o.y_m - y) <= MERGE_M for k, x, y in merged):
+                merged.append((o.kind, o.x_m, o.y_m))
+
+    def in_dust(x: float, y: float) -> bool:
+        for x0, y0, vx, vy, life_s in puff_paths:
+            # Nearest point of the puff's straight drift path over its airborne life.
+            v2 = vx * vx + vy * vy
+            a = 0.0 if v2 == 0 else max(0.0, min(life_s, ((x - x0) * vx + (y - y0) * vy) / v2))
+            if math.hypot(x - x0 - a * vx, y - y0 - a * vy) <= DUST_REACH_M:
+                return True
+        return False
+
+    return {"false_obstacles": len(merged), "false_in_dust": sum(in_dust(x, y) for _, x, y in merged),
+            "false_at": [[k, round(x, 2), round(y, 2)] for k, x, y in merged]}
+
+
+class _EchoTruth:
+    """Scores the daemon's echo choice against the simulator's truth of which echo is dust: the
+    simulated scans' truth is kept by scan time and looked up when the scan reaches the filter.
+    The hooks go in once per worker process and feed whichever scorer is current."""
+
+    current: _EchoTruth | None = None
+    _installed = False
+
+    def __init__(self) -> None:
+        self.by_t: dict[float, Any] = {}
+        self.counts = {"dust_taken_as_surface": 0, "dust_echoes_filtered": 0, "surface_steps_dropped": 0,
+                       "surface_steps_filtered": 0}
+        _EchoTruth.current = self
+        if not _EchoTruth._installed:
+            _EchoTruth._install()
+
+    @staticmethod
+    def _install() -> None:
+        import numpy as np
+
+        from marted.perception import echo
+        from marted.sim import lidar_model
+
+        _EchoTruth._installed = True
+        simulate, call = lidar_model.simulate_echo_scan, echo.EchoFilter.__call__
+
+        def simulate_and_keep(*args: Any, **kwargs: Any) -> Any:
+            e = simulate(*args, **kwargs)
+            if _EchoTruth.current is not None:
+                _EchoTruth.current.by_t[round(float(kwargs.get("t_s", 0.0)), 6)] = e.echo_is_dust
+            return e
+
+        def call_and_score(filt: Any, scan: Any) -> Any:
+            me = _EchoTruth.current
+            truth = me.by_t.pop(round(scan.t_s, 6), None) if me is not None else None
+            _, choice = echo.surface_scan(scan, filt.params)
+            if me is not None and truth is not None and choice is not None and scan.echo_ranges_m is not None:
+                present = np.isfinite(scan.echo_ranges_m)
+                kept = np.zeros_like(present)
+                if filt.mode == "first":
+                    kept[:, 0] = present[:, 0]
+                else:
+                    rows = np.flatnonzero(choice.chosen >= 0)
+                    kept[rows, choice.chosen[rows]] = True
+                c = me.counts
+                c["dust_taken_as_surface"] += int((kept & truth).sum())
+                c["dust_echoes_filtered"] += int((present & truth).sum())
+                # Steps with a surface echo that end up with none.
+                had = (present & ~truth).any(axis=1)
+                c["surface_steps_dropped"] += int((had & ~(kept & ~truth).any(axis=1)).sum())
+                c["surface_steps_filtered"] += int(had.sum())
+            return call(filt, scan)
+
+        setattr(lidar_model, "simulate_echo_scan", simulate_and_keep)  # noqa: B010 (a measuring hook)
+        setattr(echo.EchoFilter, "__call__", call_and_score)  # noqa: B010
+
+
+def run_one(variant: str, seed: int, density_per_m: float, duration_s: float | None = None,
+            truth: bool = False) -> dict[str, Any]:
+    """One mission, scored (runs in a worker process)."""
+    from marted import clock, logsetup
+    from marted.sim import dust as dust_mod
+    from marted.simrun import run_mission
+
+    logsetup.configure("error", "console")
+    scorer = _EchoTruth() if truth else None
+    config = variant_config(variant, seed, density_per_m, duration_s)
+    wall0 = time.perf_counter()
+    try:
+        outcome = clock.run(run_mission(config), virtual=True, stall_wall_s=STALL_WALL_S)
+    except Exception as err:  # one mission's failure is a result, not the campaign's end
+        return {"variant": variant, "seed": seed, "success": False, "error": f"{type(err).__name__}: {err}",
+                "wall_s": round(time.perf_counter() - wall0, 1)}
+    s = outcome.summary
+    field = dust_mod.field_of(outcome.rig)
+    paths: list[tuple[float, float, float, float, float]] = []
+    simulated = occluded = 0
+    if field is not None:
+        life_s = 3.0 * field.cfg.settling_s
+        paths = [(c[0], c[1], float(field.drift_m_s[0]), float(field.drift_m_s[1]), life_s)
+                 for c in field.emitted()]
+        simulated, occluded = field.dust_echoes, field.occluded
+    out = {"variant": variant, "seed": seed, "success": bool(s["success"]), "cycles": s["cycles"],
+           "collisions": s["collisions"], "max_fix_error_m": s["max_localization_error_m"],
+           "fixes": s["fixes"], "fixes_rejected": s["fixes_rejected"], "sweeps": s["sweeps"],
+           "dust_echoes_simulated": simulated, "surface_echoes_occluded": occluded,
+           "dust_echoes_seen": s["dust_echoes_seen"], "dust_echoes_rejected": s["dust_echoes_rejected"],
+           "ended": s["ended"], "wall_s": round(time.perf_counter() - wall0, 1)}
+    out.update(_false_obstacles(outcome, paths))
+    if scorer is not None:
+        out.update(scorer.counts)
+    return out
+
+
+def _new_false(results: list[dict[str, Any]]) -> None:
+    """Per mission with dust: its false obstacles that the same seed without dust does not have
+    (same kind within MERGE_M), as ``false_not_without_dust`` (None when that seed did not run)."""
+    clean = {r["seed"]: r.get("false_at", []) for r in results if r["variant"] == "none"}
+    for r in results:
+        if r["variant"] == "none" or r["seed"] not in clean:
+            r["false_not_without_dust"] = None
+            continue
+        r["false_not_without_dust"] = sum(
+            not any(k == k0 and math.hypot(x - x0, y - y0) <= MERGE_M for k0, x0, y0 in clean[r["seed"]])
+            for k, x, y in r.get("false_at", []))
+
+
+def _table(results: list[dict[str, Any]], variants: list[str]) -> str:
+    _new_false(results)
+    lines = [f"{'variant':8} {'missions':>8} {'success':>8} {'cycles':>7} {'collis.':>7} {'max fix mm':>10} "
+             f"{'false obst.':>11} {'in dust':>7} {'not w/o dust':>12} {'dust sim.':>9} {'seen':>8} {'rejected':>8}"]
+    for v in variants:
+        rs = [r for r in results if r["variant"] == v]
+        ok = [r for r in rs if "error" not in r]
+        fix = [r["max_fix_error_m"] for r in ok if isinstance(r["max_fix_error_m"], float)
+               and math.isfinite(r["max_fix_error_m"])]
+        def total(key: str, rows: list[dict[str, Any]] = rs) -> int:
+            return sum(int(r.get(key) or 0) for r in rows)
+
+        compared = [r for r in rs if r.get("false_not_without_dust") is not None]
+        # "-": no mission of this variant has its seed run without dust to compare with.
+        new_false = str(total("false_not_without_dust", compared)) if compared else "-"
+        lines.append(f"{v:8} {len(rs):8d} {total('success'):8d} {total('cycles'):7d} {total('collisions'):7d} "
+                     f"{1000 * max(fix, default=math.nan):10.1f} {total('false_obstacles'):11d} "
+                     f"{total('false_in_dust'):7d} {new_false:>12} "
+                     f"{total('dust_echoes_simulated'):9d} "
+                     f"{total('dust_echoes_seen'):8d} {total('dust_echoes_rejected'):8d}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, default=20, help="missions per variant (seeds first..first+N-1)")
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--density-per-m", type=float, default=1.5, help="sim.dust.density_per_m")
+    p.add_argument("--duration-s", type=float, default=None, help="mission length (default: mission.duration_s)")
+    p.add_argument("--truth", action="store_true",
+                   help="also score every echo choice against the simulator's truth (dust taken as surface)")
+    p.add_argument("--out", default="run/dust_campaign", metavar="DIR")
+    p.add_argument("--json", metavar="FILE", help="also write every mission's result here")
+    args = p.parse_args(argv)
+    problems = []
+    if not 0 <= args.first_seed <= 2**62:
+        problems.append(f"--first-seed must be within 0..2^62 (got {args.first_seed})")
+    if not 1 <= args.seeds <= 10_000:
+        problems.append(f"--seeds must be within 1..10000 (got {args.seeds})")
+    if not 1 <= args.jobs <= 64:
+        problems.append(f"--jobs must be within 1..64 (got {args.jobs})")
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and 1 <= args.duration_s <= 86_400):
+        problems.append(f"--duration-s must be within 1..86400 (got {args.duration_s})")
+    if not (math.isfinite(args.density_per_m) and 0 <= args.density_per_m <= 20):
+        problems.append(f"--density-per-m must be within 0..20 (got {args.density_per_m})")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        problems.append(f"--out {out}: exists and is not a directory")
+    if problems:
+        print(f"dust_campaign: {problems[0]}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    results: list[dict[str, Any]] = []
+    todo = []
+    tag = (f"d{args.density_per_m:g}" + (f"-t{args.duration_s:g}" if args.duration_s is not None else "")
+           + ("-truth" if args.truth else ""))
+    for seed in seeds:  # seed by seed: a campaign cut short still compares the variants
+        for v in args.variants:
+            f = out / f"{v}-{tag}-seed{seed:04d}.json"
+            if f.is_file():
+                results.append(json.loads(f.read_text(encoding="utf-8")))
+            else:
+                todo.append((v, seed, f))
+    t0 = time.monotonic()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        futures = {pool.submit(run_one, v, seed, args.density_per_m, args.duration_s, args.truth): f
+                   for v, seed, f in todo}
+        for k, fut in enumerate(as_completed(futures), 1):
+            r = fut.result()
+            futures[fut].write_text(json.dumps(r) + "\n", encoding="utf-8")
+            results.append(r)
+            print(f"[{k}/{len(todo)} {time.monotonic() - t0:.0f} s] {r['variant']} seed {r['seed']}: "
+                  f"success {r['success']} cycles {r.get('cycles')} false {r.get('false_obstacles')} "
+                  f"fix {r.get('max_fix_error_m')} {r.get('error', '')}", flush=True)
+    results.sort(key=lambda r: (VARIANTS.index(r["variant"]), r["seed"]))
+    length = f"{args.duration_s:g} s" if args.duration_s is not None else "full-length"
+    print(f"seeds {seeds.start}..{seeds.stop - 1}, {length} missions, dust density {args.density_per_m:g} /m")
+    print(_table(results, args.variants))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
