@@ -49,7 +49,6 @@ KNOWN_LONG_MODULES: dict[str, int] = {
     "drivers/hokuyo/emulator.py": 947,
     "marted/bench/cases_perception.py": 472,
     "marted/campaign.py": 519,
-    "marted/config.py": 833,
     "marted/io/recorder.py": 447,
     "marted/perception/detect.py": 844,
     "marted/perception/ground.py": 430,
