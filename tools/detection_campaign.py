@@ -49,6 +49,7 @@ from marted.bench.cases_perception import (
     scene_config,
     thesis_scene,
 )
+from marted.bench.peers.thesis_detector import detect_sweep_by_method
 from marted.perception.detect import detect_sweep
 from marted.perception.grid import arena_grid, mark_detection
 
@@ -93,7 +94,7 @@ def main() -> int:
                 scene = thesis_scene(kind, size, d, seed)
                 t = scene.truth[0]
                 for method in tables:
-                    det = detect_sweep(scene.sweep, scene.config.perception, scene.region, method)
+                    det = detect_sweep_by_method(method, scene.sweep, scene.config.perception, scene.region)
                     ok = matches(det, t, detected_tolerance_m(t))
                     hits[method][d] += ok
                     if kind == "crater":
@@ -116,7 +117,7 @@ def main() -> int:
     false = 0
     for seed in range(args.empty):
         s = empty_scene(500 + seed)
-        false += len(detect_sweep(s.sweep, s.config.perception, s.region, "default").obstacles)
+        false += len(detect_sweep(s.sweep, s.config.perception, s.region).obstacles)
     print(f"\nobstacle-free undulating terrain: {false} false obstacles in {args.empty} sweeps")
     doc["empty_false_obstacles"] = false
 
@@ -126,7 +127,7 @@ def main() -> int:
     layout_missed: list[str] = []
     for seed in range(args.first_layout, args.first_layout + args.layouts):
         s = layout_scene(seed)
-        det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+        det = detect_sweep(s.sweep, s.config.perception, s.region)
         grid = mark_detection(arena_grid(ArenaMap.from_config(s.config.arena), 0.05), det)
         layout_false += false_obstacles(det, s.truth)
         for t in s.truth:

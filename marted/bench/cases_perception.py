@@ -18,9 +18,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from marted.bench import BenchCase, BenchSkipped
+from marted.bench.peers.thesis_detector import detect_by_method, detect_sweep_by_method
 from marted.config import Config
 from marted.messages import Cell, FloatArray, OccupancyGrid
-from marted.perception.detect import detect, detect_sweep
 from marted.perception.result import Detection, Region, arena_region
 from marted.perception.sweep import Sweep, configured_pitches
 
@@ -342,7 +342,7 @@ def thesis_table(method: str, seeds: int, first_seed: int = 0) -> dict[str, dict
             hits = 0
             for seed in range(first_seed, first_seed + seeds):
                 scene = thesis_scene(kind, size, d, seed)
-                det = detect_sweep(scene.sweep, scene.config.perception, scene.region, method)
+                det = detect_sweep_by_method(method, scene.sweep, scene.config.perception, scene.region)
                 hits += matches(det, scene.truth[0], detected_tolerance_m(scene.truth[0]))
             row[d] = hits / seeds
         table[label] = row
@@ -374,7 +374,7 @@ def _setup_sweep(method: str) -> Callable[[], Callable[[], object]]:
         base = arena_grid(ArenaMap.from_config(scene.config.arena), pc.grid_resolution_m)
 
         def run() -> object:
-            det = detect_sweep(scene.sweep, pc, scene.region, method)
+            det = detect_sweep_by_method(method, scene.sweep, pc, scene.region)
             return mark_detection(base, det)
 
         run()  # JIT warm-up
@@ -405,7 +405,7 @@ def _setup_cloud(method: str) -> Callable[[], Callable[[], object]]:
         sensor = scene.sweep.sensor_xyz_m()
 
         def run() -> object:
-            return detect(cloud, pc, sensor, method, scene.region)
+            return detect_by_method(method, cloud, pc, sensor, scene.region)
 
         run()
         return run

@@ -33,7 +33,7 @@ def _pose(text: str) -> tuple[float, float, float]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cloud", metavar="FILE", required=True,
                         help="PCD (ascii, binary or binary_compressed) or .npy N x 3, metres, z up")
-    parser.add_argument("--method", choices=("thesis", "default"),
+    parser.add_argument("--method", choices=("thesis"),
                         help="pipeline (default: perception.method of the config)")
     parser.add_argument("--grid-out", metavar="PATH.yaml",
                         help="write the occupancy grid (ROS map_server YAML + PGM, see marted.io.grid)")
@@ -46,9 +46,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from marted.arena import ArenaMap
+    from marted.bench.peers.thesis_detector import detect_by_method
     from marted.clock import MonotonicClock
     from marted.io.pcd import read_cloud
-    from marted.perception.detect import detect
     from marted.perception.grid import arena_grid, cloud_grid, mark_detection
     from marted.perception.result import arena_region
     from marted.perception.warm import warm_up
@@ -73,9 +73,13 @@ def run(args: argparse.Namespace) -> int:
         region = arena_region(config.arena.length_m, config.arena.width_m, pc.wall_margin_m)
 
     warm_up(pc, sensor[2])  # so elapsed_ms times the detection, not loading compiled kernels
+    if method == "thesis":
+        from marted.bench.peers.thesis_detector import warm_up as warm_up_thesis
+
+        warm_up_thesis(pc, sensor[2])
     clock = MonotonicClock()
     t0 = clock.now_s()
-    detection = detect(points, pc, sensor, method, region)
+    detection = detect_by_method(method, points, pc, sensor, region)
     elapsed_ms = (clock.now_s() - t0) * 1e3
 
     out: dict[str, object] = {"cloud": args.cloud, **detection.to_json(), "elapsed_ms": round(elapsed_ms, 3)}

@@ -1,12 +1,11 @@
-"""Perception warm-up: every numba kernel of both pipelines loaded (or compiled) before use.
+"""Perception warm-up: every numba kernel of the default detector loaded (or compiled) before use.
 
 A numba kernel is loaded from its on-disk cache, or compiled, at its first call with each
 argument type signature; the first load in a process also initialises numba's typing and
 target context (about a second on the rover's CPU). :func:`warm_up` runs the default pipeline
 (thesis chapter 4: height map, ground surface, residuals, shadows) on a tiny ordered sweep and
-on its bare cloud, and the thesis pipeline (section 4.2: voxels, RANSAC tiles, Euclidean
-clusters) on the same cloud, with the argument types the daemon and the CLI pass, so the first
-real sweep pays nothing of that.
+on its bare cloud, with the argument types the daemon and the CLI pass, so the first real
+sweep pays nothing of that.
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ from marted.perception.result import Region
 from marted.perception.sweep import Sweep
 
 
-def _tiny_sweep(height_m: float) -> Sweep:
+def tiny_sweep(height_m: float) -> Sweep:
     """A level pitch sweep over flat ground with a 0.1 m box standing on it and a 0.1 m deep
     pit, from a sensor ``height_m`` above the origin; beams behind the sensor return nothing."""
     pitches_rad = np.radians(np.linspace(8.0, 40.0, 12))
@@ -48,10 +47,9 @@ def _tiny_sweep(height_m: float) -> Sweep:
 def warm_up(config: PerceptionConfig | None = None, height_m: float = 0.35) -> None:
     """Load or compile every detection kernel for the argument types of real calls."""
     pc = config or PerceptionConfig()
-    sweep = _tiny_sweep(height_m)
+    sweep = tiny_sweep(height_m)
     region = Region(-5.0, 5.0, -5.0, 5.0)
     cloud = sweep.cloud()
     sensor = sweep.sensor_xyz_m()
-    detect_sweep(sweep, pc, region, "default")
-    detect(cloud, pc, sensor, "default")
-    detect(cloud, pc, sensor, "thesis", region)
+    detect_sweep(sweep, pc, region)
+    detect(cloud, pc, sensor)

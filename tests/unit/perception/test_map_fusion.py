@@ -107,7 +107,7 @@ def test_ground_cells_of_a_real_sweep_are_plain_ground() -> None:
     cells = bad = 0
     for seed in range(4):
         s = layout_scene(seed)
-        det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+        det = detect_sweep(s.sweep, s.config.perception, s.region)
         g = det.ground_xy_m
         assert g.shape[0] > 1000
         with_obstacles = World.generate(scene_config(None, rocks=3, craters=2), seed)

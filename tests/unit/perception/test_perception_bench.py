@@ -18,7 +18,7 @@ def test_bench_cloud_is_an_unordered_cloud_the_detector_reads() -> None:
     # Shuffled: consecutive returns are not neighbours along a scan.
     steps = (abs(cloud[1:] - cloud[:-1]).sum(axis=1) < 0.02).mean()
     assert steps < 0.05
-    det = detect(cloud, scene.config.perception, scene.sweep.sensor_xyz_m(), "default", scene.region)
+    det = detect(cloud, scene.config.perception, scene.sweep.sensor_xyz_m(), scene.region)
     t = scene.truth[0]
     assert any(o.kind == "crater" and math.hypot(o.x_m - t.x_m, o.y_m - t.y_m) < t.size_m / 2 for o in det.obstacles)
     assert det.rocks == ()

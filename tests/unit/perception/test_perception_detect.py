@@ -1,4 +1,5 @@
-"""Obstacle detection against simulated ground truth (seeded), both pipelines side by side.
+"""Obstacle detection against simulated ground truth (seeded), the default pipeline beside the
+thesis one (kept in marted.bench.peers for comparison).
 
 The full 20-seed campaign is ``tools/detection_campaign.py``; here 5 seeds per cell keep the
 run affordable while every threshold still can fail.
@@ -27,9 +28,10 @@ from marted.bench.cases_perception import (
     matches,
     thesis_scene,
 )
+from marted.bench.peers.thesis_detector import detect_by_method, detect_sweep_by_method
 from marted.config import Config
 from marted.messages import Cell
-from marted.perception.detect import detect, detect_sweep
+from marted.perception.detect import detect_sweep
 from marted.perception.grid import arena_grid, mark_detection
 from marted.perception.result import NoGroundError, PerceptionError
 
@@ -47,14 +49,14 @@ def _table(scenes: dict[tuple[str, float, float], list[Scene]], method: str) -> 
     table: dict[str, dict[float, float]] = {}
     for (kind, size, d), trials in scenes.items():
         label = f"rock {round(size * 1000)} mm" if kind == "rock" else f"crater {round(THESIS_CRATER[0] * 1000)} mm"
-        hits = [matches(detect_sweep(s.sweep, s.config.perception, s.region, method), s.truth[0],
+        hits = [matches(detect_sweep_by_method(method, s.sweep, s.config.perception, s.region), s.truth[0],
                         detected_tolerance_m(s.truth[0])) for s in trials]
         table.setdefault(label, {})[d] = float(np.mean(hits))
     return table
 
 
 def test_thesis_test_detection_rates(thesis_scenes: dict[tuple[str, float, float], list[Scene]]) -> None:
-    default = _table(thesis_scenes, "default")
+    default = _table(thesis_scenes)
     thesis = _table(thesis_scenes, "thesis")
     print()
     print(format_table(f"default pipeline, {SEEDS} terrain seeds per cell, centre on the obstacle", default))
@@ -70,7 +72,7 @@ def test_no_false_rock_at_crater_rims(thesis_scenes: dict[tuple[str, float, floa
         if kind != "crater":
             continue
         for s in trials:
-            det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+            det = detect_sweep(s.sweep, s.config.perception, s.region)
             t = s.truth[0]
             rims = [o for o in det.rocks if math.hypot(o.x_m - t.x_m, o.y_m - t.y_m) < t.size_m / 2 + 0.2]
             assert not rims, rims
@@ -80,7 +82,7 @@ def test_at_most_one_false_obstacle_in_twenty_empty_sweeps() -> None:
     false = 0
     for seed in range(20):
         s = empty_scene(500 + seed)
-        det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+        det = detect_sweep(s.sweep, s.config.perception, s.region)
         false += len(det.obstacles)
     assert false <= 1
 
@@ -89,7 +91,7 @@ def test_random_layouts_mark_every_obstacle_in_view() -> None:
     rocks = craters = rocks_ok = craters_ok = 0
     for seed in range(8):
         s = layout_scene(seed)
-        det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+        det = detect_sweep(s.sweep, s.config.perception, s.region)
         grid = mark_detection(arena_grid(ArenaMap.from_config(s.config.arena), 0.05), det)
         assert false_obstacles(det, s.truth) == 0
         for t in s.truth:
@@ -109,7 +111,7 @@ def test_random_layouts_mark_every_obstacle_in_view() -> None:
 
 def test_grid_marks_classes_walls_and_depth() -> None:
     s = thesis_scene("crater", 0.15, 1.5, 0)
-    det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+    det = detect_sweep(s.sweep, s.config.perception, s.region)
     grid = mark_detection(arena_grid(ArenaMap.from_config(s.config.arena), 0.05), det)
     t = s.truth[0]
     r, c = grid.cell_of(t.x_m, t.y_m)
@@ -131,7 +133,7 @@ def rock_scene() -> Scene:
 def test_nan_and_inf_points_are_dropped_and_counted(rock_scene: Scene, method: str) -> None:
     s = rock_scene
     cloud = s.sweep.cloud()
-    clean = detect(cloud, s.config.perception, s.sweep.sensor_xyz_m(), method, s.region)
+    clean = detect_by_method(method, cloud, s.config.perception, s.sweep.sensor_xyz_m(), s.region)
     dirty = cloud.copy()
     rng = np.random.default_rng(0)
     idx = rng.choice(cloud.shape[0], 500, replace=False)
@@ -139,7 +141,7 @@ def test_nan_and_inf_points_are_dropped_and_counted(rock_scene: Scene, method: s
     dirty[idx[200:400], 2] = np.inf
     dirty[idx[400:], 1] = -np.inf
     extra = np.concatenate([cloud, dirty[idx]])
-    det = detect(extra, s.config.perception, s.sweep.sensor_xyz_m(), method, s.region)
+    det = detect_by_method(method, extra, s.config.perception, s.sweep.sensor_xyz_m(), s.region)
     assert det.points_rejected == 500 and det.points_in == cloud.shape[0] + 500
     assert [(o.kind, round(o.x_m, 6)) for o in det.obstacles] == [(o.kind, round(o.x_m, 6))
                                                                   for o in clean.obstacles]
@@ -151,34 +153,34 @@ def test_empty_and_groundless_clouds_raise_clear_errors(method: str) -> None:
     pc = Config().perception
     sensor = (0.0, 0.0, 0.35)
     with pytest.raises(NoGroundError, match="the cloud is empty"):
-        detect(np.zeros((0, 3)), pc, sensor, method)
+        detect_by_method(method, np.zeros((0, 3)), pc, sensor)
     with pytest.raises(NoGroundError, match="no finite points"):
-        detect(np.full((50, 3), np.nan), pc, sensor, method)
+        detect_by_method(method, np.full((50, 3), np.nan), pc, sensor)
     rng = np.random.default_rng(1)
     # A wall only: a vertical sheet of points 1 m ahead.
     wall = np.column_stack([np.full(3000, 1.0), rng.uniform(-1, 1, 3000), rng.uniform(0.0, 0.46, 3000)])
     with pytest.raises(NoGroundError, match="no ground"):
-        detect(wall, pc, sensor, method)
+        detect_by_method(method, wall, pc, sensor)
     # A flat sheet 1.5 m up is no ground either.
     roof = np.column_stack([rng.uniform(0.5, 3, (3000, 2)), np.full(3000, 1.5)])
     with pytest.raises(NoGroundError, match="no ground"):
-        detect(roof, pc, sensor, method)
+        detect_by_method(method, roof, pc, sensor)
     with pytest.raises(NoGroundError, match=r"within 4\.0 m"):
-        detect(np.array([[20.0, 0.0, 0.0]]), pc, sensor, method)
+        detect_by_method(method, np.array([[20.0, 0.0, 0.0]]), pc, sensor)
     with pytest.raises(PerceptionError, match="N x 3"):
-        detect(np.zeros((10, 2)), pc, sensor, method)
+        detect_by_method(method, np.zeros((10, 2)), pc, sensor)
 
 
 def test_unknown_method_is_an_error() -> None:
     with pytest.raises(PerceptionError, match="unknown detection method 'magic'"):
-        detect(np.zeros((3, 3)), Config().perception, (0, 0, 0.35), "magic")
+        detect_by_method("magic", np.zeros((3, 3)), Config().perception, (0, 0, 0.35))
 
 
 def test_detection_repeats_exactly(rock_scene: Scene) -> None:
     s = rock_scene
     for method in ("default", "thesis"):
-        a = detect_sweep(s.sweep, s.config.perception, s.region, method)
-        b = detect_sweep(s.sweep, s.config.perception, s.region, method)
+        a = detect_sweep_by_method(method, s.sweep, s.config.perception, s.region)
+        b = detect_sweep_by_method(method, s.sweep, s.config.perception, s.region)
         assert a.obstacles == b.obstacles
 
 
@@ -189,10 +191,10 @@ def test_crater_hidden_behind_its_rim_is_found_by_its_rim_shadow() -> None:
         s = thesis_scene("crater", THESIS_CRATER[1], 2.5, seed)
         t = s.truth[0]
         pc = s.config.perception
-        det = detect_sweep(s.sweep, pc, s.region, "default")
+        det = detect_sweep(s.sweep, pc, s.region)
         assert matches(det, t, detected_tolerance_m(t)), (seed, det.obstacles)
         crater = min(det.craters, key=lambda o: math.hypot(o.x_m - t.x_m, o.y_m - t.y_m))
         assert crater.height_m >= pc.hidden_crater_depth_m
         # Without the rim-shadow evidence (more lines than a sweep has) it is lost.
         blind = s.config.with_updates(perception={"rim_min_lines": 100_000}).perception
-        assert not matches(detect_sweep(s.sweep, blind, s.region, "default"), t, detected_tolerance_m(t))
+        assert not matches(detect_sweep(s.sweep, blind, s.region), t, detected_tolerance_m(t))

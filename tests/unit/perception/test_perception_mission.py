@@ -105,9 +105,9 @@ def test_far_shallow_craters_hidden_in_their_bowl_are_found() -> None:
 def test_bearing_sectors_are_monotonic_around_the_sensor() -> None:
     import math
 
-    from marted.perception.detect import _bearing_bin
+    from marted.perception.shadows import bearing_bin
 
-    bins = [_bearing_bin(math.cos(a), math.sin(a), 720) for a in
+    bins = [bearing_bin(math.cos(a), math.sin(a), 720) for a in
             [math.radians(d) for d in range(0, 360, 5)]]
     assert bins == sorted(bins) and bins[0] == 0 and bins[-1] >= 700
-    assert _bearing_bin(0.0, 0.0, 720) == 0
+    assert bearing_bin(0.0, 0.0, 720) == 0

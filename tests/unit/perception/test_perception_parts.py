@@ -7,10 +7,11 @@ import pytest
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from marted.perception.cluster import euclidean_clusters
-from marted.perception.ground import ransac_tiles, surface_from_blocks
+from marted.bench.peers.cluster import euclidean_clusters
+from marted.bench.peers.ransac_tiles import ransac_tiles
+from marted.bench.peers.voxel import voxel_downsample
+from marted.perception.ground import surface_from_blocks
 from marted.perception.result import PerceptionError
-from marted.perception.voxel import voxel_downsample
 
 
 def test_voxel_averages_points_per_cube() -> None:

@@ -1,4 +1,5 @@
-"""The perception warm-up loads every detection kernel, so the first real sweep loads none."""
+"""The perception warm-up loads every kernel of the default detector (every module of the
+package), so the first real sweep loads none."""
 
 from __future__ import annotations
 
@@ -10,21 +11,19 @@ import textwrap
 SCRIPT = textwrap.dedent("""
     import json
     from numba.core.registry import CPUDispatcher
-    import marted.perception.cluster, marted.perception.detect, marted.perception.ground
-    import marted.perception.result, marted.perception.sweep, marted.perception.voxel, marted.io.pcd
+    import importlib, pkgutil
+    import marted.perception, marted.io.pcd
     from marted.perception.warm import warm_up
     from marted.bench.cases_perception import thesis_scene
 
-    mods = [marted.perception.cluster, marted.perception.detect, marted.perception.ground,
-            marted.perception.result, marted.perception.sweep, marted.perception.voxel]
+    mods = [importlib.import_module(f"marted.perception.{m.name}")
+            for m in pkgutil.iter_modules(marted.perception.__path__)]
     kernels = {f"{m.__name__}.{k}": v for m in mods for k, v in vars(m).items() if isinstance(v, CPUDispatcher)}
     scene = thesis_scene("crater", 0.15, 2.5, 1)  # built before the warm-up: the simulator's own kernels
     warm_up(scene.config.perception)
     after_warm = {k: len(v.signatures) for k, v in kernels.items()}
-    for method in ("default", "thesis"):
-        marted.perception.detect.detect_sweep(scene.sweep, scene.config.perception, scene.region, method)
-        marted.perception.detect.detect(scene.sweep.cloud(), scene.config.perception,
-                                        scene.sweep.sensor_xyz_m(), method)
+    marted.perception.detect.detect_sweep(scene.sweep, scene.config.perception, scene.region)
+    marted.perception.detect.detect(scene.sweep.cloud(), scene.config.perception, scene.sweep.sensor_xyz_m())
     after_use = {k: len(v.signatures) for k, v in kernels.items()}
     print(json.dumps({"warm": after_warm, "use": after_use}))
 """)

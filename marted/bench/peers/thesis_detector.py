@@ -1,8 +1,8 @@
-"""The thesis pipeline (section 4.2), kept for side-by-side comparison with the default.
+"""The thesis pipeline (section 4.2), kept for side-by-side comparison with the default detector.
 
-1. 50 mm voxel downsampling, the points of a voxel averaged (:mod:`marted.perception.voxel`);
+1. 50 mm voxel downsampling, the points of a voxel averaged (:mod:`marted.bench.peers.voxel`);
 2. overlapping 1 m tiles, a seeded RANSAC ground plane per tile, inliers removed
-   (:func:`marted.perception.ground.ransac_tiles`; the RANSAC distance is the obstacle
+   (:func:`marted.bench.peers.ransac_tiles.ransac_tiles`; the RANSAC distance is the obstacle
    threshold of section 4.3, ``obstacle_height_m`` = 75 mm);
 3. the remaining points clustered by Euclidean distance (100 mm), clusters smaller than
    ``min_cluster_points`` dropped as dust;
@@ -19,17 +19,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from marted.bench.peers.cluster import euclidean_clusters
+from marted.bench.peers.ransac_tiles import ransac_tiles
+from marted.bench.peers.voxel import voxel_downsample
 from marted.config import PerceptionConfig
 from marted.messages import FloatArray, Obstacle
-from marted.perception.cluster import euclidean_clusters
-from marted.perception.ground import ransac_tiles
-from marted.perception.result import (
-    Detection,
-    NoGroundError,
-    Region,
-    checked_cloud,
-)
-from marted.perception.voxel import voxel_downsample
+from marted.perception.detect import detect, detect_sweep
+from marted.perception.result import Detection, NoGroundError, PerceptionError, Region, checked_cloud
+from marted.perception.sweep import Sweep
 
 
 def detect_thesis(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m: tuple[float, float, float],
@@ -80,3 +77,33 @@ def detect_thesis(points_m: FloatArray, config: PerceptionConfig, sensor_xyz_m: 
         points_used=int(pts.shape[0]),
         sensor_xyz_m=(float(sensor_xyz_m[0]), float(sensor_xyz_m[1]), float(sensor_xyz_m[2])),
     )
+
+
+METHODS = ("default", "thesis")
+
+
+def detect_by_method(method: str, points_m: FloatArray, config: PerceptionConfig,
+                     sensor_xyz_m: tuple[float, float, float], region: Region | None = None) -> Detection:
+    """Either pipeline on a bare cloud, by name (``METHODS``), for side-by-side comparisons."""
+    if method == "thesis":
+        return detect_thesis(points_m, config, sensor_xyz_m, region)
+    if method == "default":
+        return detect(points_m, config, sensor_xyz_m, region)
+    raise PerceptionError(f"unknown detection method {method!r}; known: {', '.join(METHODS)}")
+
+
+def detect_sweep_by_method(method: str, sweep: Sweep, config: PerceptionConfig,
+                           region: Region | None = None) -> Detection:
+    """Either pipeline on an ordered sweep: the default one also reads its scan order and lost
+    beams, the thesis one only its cloud."""
+    if method == "default":
+        return detect_sweep(sweep, config, region)
+    return detect_by_method(method, sweep.cloud(), config, sweep.sensor_xyz_m(), region)
+
+
+def warm_up(config: PerceptionConfig, height_m: float = 0.35) -> None:
+    """Load or compile the thesis pipeline's kernels (voxels, RANSAC tiles, clusters)."""
+    from marted.perception.warm import tiny_sweep
+
+    sweep = tiny_sweep(height_m)
+    detect_thesis(sweep.cloud(), config, sweep.sensor_xyz_m(), Region(-5.0, 5.0, -5.0, 5.0))
