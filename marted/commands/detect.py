@@ -33,7 +33,7 @@ def _pose(text: str) -> tuple[float, float, float]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cloud", metavar="FILE", required=True,
                         help="PCD (ascii, binary or binary_compressed) or .npy N x 3, metres, z up")
-    parser.add_argument("--method", choices=("thesis"),
+    parser.add_argument("--method", choices=("default", "thesis"),
                         help="pipeline (default: perception.method of the config)")
     parser.add_argument("--grid-out", metavar="PATH.yaml",
                         help="write the occupancy grid (ROS map_server YAML + PGM, see marted.io.grid)")

@@ -56,7 +56,7 @@ def _table(scenes: dict[tuple[str, float, float], list[Scene]], method: str) -> 
 
 
 def test_thesis_test_detection_rates(thesis_scenes: dict[tuple[str, float, float], list[Scene]]) -> None:
-    default = _table(thesis_scenes)
+    default = _table(thesis_scenes, "default")
     thesis = _table(thesis_scenes, "thesis")
     print()
     print(format_table(f"default pipeline, {SEEDS} terrain seeds per cell, centre on the obstacle", default))
