@@ -10,7 +10,7 @@ obstacles on obstacle-free undulating terrain, and the random full-arena layouts
 crater in view within 3 m, centre within 100 mm). For every crater the default pipeline misses
 in the table it prints how far below the undisturbed ground any return in the crater lies: a
 few millimetres means the crater was hidden behind its rim, not overlooked. The mission scenes
-(:func:`marted.bench.cases_perception.mission_scene`) are sweeps as the daemon takes them in a
+(:func:`marted.bench.perception_scenes.mission_scene`) are sweeps as the daemon takes them in a
 mission: whole generated worlds, the rover pitched and rolled on the terrain anywhere in the
 start and obstacle zones, the gimbal reaching the sweep offsets as the daemon sends them (one
 per scan) and the servo deadband and slew let it; they count false obstacles and false CONCAVE
@@ -30,7 +30,8 @@ import time
 import numpy as np
 
 from marted.arena import ArenaMap
-from marted.bench.cases_perception import (
+from marted.bench.peers.thesis_detector import detect_sweep_by_method
+from marted.bench.perception_scenes import (
     THESIS_CRATER,
     THESIS_DISTANCES_M,
     THESIS_ROCK_HEIGHTS_M,
@@ -49,7 +50,6 @@ from marted.bench.cases_perception import (
     scene_config,
     thesis_scene,
 )
-from marted.bench.peers.thesis_detector import detect_sweep_by_method
 from marted.perception.detect import detect_sweep
 from marted.perception.grid import arena_grid, mark_detection
 

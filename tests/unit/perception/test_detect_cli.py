@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from marted.bench.cases_perception import thesis_scene
+from marted.bench.perception_scenes import thesis_scene
 from marted.cli import main
 from marted.io.pcd import write_pcd
 from marted.messages import Cell

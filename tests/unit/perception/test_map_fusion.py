@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from marted.arena import ArenaMap
-from marted.bench.cases_perception import layout_scene
+from marted.bench.perception_scenes import layout_scene
 from marted.config import Config
 from marted.messages import Cell, Obstacle
 from marted.perception.detect import detect_sweep
@@ -101,7 +101,7 @@ def test_ground_cells_of_a_real_sweep_are_plain_ground() -> None:
     # The detector's plain-ground cells clear earlier marks, so they must be ground the
     # detector's own thresholds call flat: checked against the simulated surface with and
     # without the obstacles, at every cell's centre and corners.
-    from marted.bench.cases_perception import scene_config
+    from marted.bench.perception_scenes import scene_config
     from marted.sim.world import World
 
     cells = bad = 0

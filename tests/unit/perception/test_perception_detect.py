@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from marted.arena import ArenaMap
-from marted.bench.cases_perception import (
+from marted.bench.peers.thesis_detector import detect_by_method, detect_sweep_by_method
+from marted.bench.perception_scenes import (
     THESIS_CRATER,
     THESIS_DISTANCES_M,
     THESIS_ROCK_HEIGHTS_M,
@@ -28,7 +29,6 @@ from marted.bench.cases_perception import (
     matches,
     thesis_scene,
 )
-from marted.bench.peers.thesis_detector import detect_by_method, detect_sweep_by_method
 from marted.config import Config
 from marted.messages import Cell
 from marted.perception.detect import detect_sweep

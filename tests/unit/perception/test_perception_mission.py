@@ -1,6 +1,6 @@
 """Mission sweeps: whole generated worlds, the rover anywhere in the start and obstacle zones.
 
-Sweeps as the daemon takes them in a mission (:func:`marted.bench.cases_perception.mission_scene`):
+Sweeps as the daemon takes them in a mission (:func:`marted.bench.perception_scenes.mission_scene`):
 the rover pitched and rolled on the terrain, the scan plane levelled with an attitude estimate a
 few tenths of a degree off, the daemon's sweep and assembly, the shipped default configuration.
 The full campaign (40 sweeps and more) is ``tools/detection_campaign.py --mission N``.
@@ -16,7 +16,7 @@ from __future__ import annotations
 import pytest
 
 from marted.arena import ArenaMap
-from marted.bench.cases_perception import (
+from marted.bench.perception_scenes import (
     Scene,
     in_view,
     marked,
@@ -86,7 +86,7 @@ def test_far_shallow_craters_hidden_in_their_bowl_are_found() -> None:
     # Layouts 5, 22 and 24: craters 52-96 mm deep at 2.7-2.9 m. From 0.35 m their inside is a
     # hole in the returns; only the top of the far wall shows, 19-28 mm below the undisturbed
     # ground (under crater_min_depth_m against the fitted ground). The hidden-bowl cue finds them.
-    from marted.bench.cases_perception import layout_scene
+    from marted.bench.perception_scenes import layout_scene
 
     for seed in (5, 22, 24):
         s = layout_scene(seed)

@@ -14,7 +14,7 @@ SCRIPT = textwrap.dedent("""
     import importlib, pkgutil
     import marted.perception, marted.io.pcd
     from marted.perception.warm import warm_up
-    from marted.bench.cases_perception import thesis_scene
+    from marted.bench.perception_scenes import thesis_scene
 
     mods = [importlib.import_module(f"marted.perception.{m.name}")
             for m in pkgutil.iter_modules(marted.perception.__path__)]
