@@ -76,7 +76,10 @@ def main() -> int:
         for tag, seed, ground, empty, truth, cloud, pitches, ranges in scenes:
             for mode in modes:
                 a = time.perf_counter()
-                det = detect(cloud, pc, sensor) if mode == "cloud" else detect_sweep(_sweep(pitches, ranges), pc)
+                if mode == "cloud":
+                    det = detect(cloud, pc, sensor)
+                else:
+                    det = detect_sweep(_sweep(pitches, ranges), pc)
                 if mode == "cloud":
                     times.append(1e3 * (time.perf_counter() - a))
                 for t in truth:

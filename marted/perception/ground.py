@@ -227,14 +227,15 @@ def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
 
 def surface_from_blocks(block_z_m: FloatArray, block_valid: np.ndarray, window_blocks: int,
                         inlier_m: float, expected_z_m: float, tolerance_m: float,
-                        needed: np.ndarray | None = None) -> tuple[FloatArray, int]:
+                        needed: np.ndarray | None = None, low_reject_m: float = 0.0) -> tuple[FloatArray, int]:
     """Smooth ground height at every block centre, and how many blocks support it.
 
     1. median of the valid block heights in a (2r+1)^2 window: robust while obstacles cover
        less than half of it;
     2. blocks further than ``inlier_m`` from their own window median are obstacles, not ground;
     3. a Gaussian-weighted local quadric through the remaining blocks follows the undulations
-       (a plane or a mean flattens every crest by a good part of its amplitude);
+       (a plane or a mean flattens every crest by a good part of its amplitude); with
+       ``low_reject_m`` it is fitted again without the blocks that far below it;
     4. blocks whose ground is not within ``tolerance_m`` of the expected level, or that saw no
        ground, take the ground of their neighbours.
 
@@ -248,6 +249,14 @@ def surface_from_blocks(block_z_m: FloatArray, block_valid: np.ndarray, window_b
     g0 = _window_median(block_z_m, block_valid, wide, r, 3)
     inlier = block_valid & np.isfinite(g0) & (np.abs(block_z_m - np.nan_to_num(g0)) < inlier_m)
     g = _local_quadric(block_z_m, inlier, g0, need, r, max(1.0, r / 1.5))
+    if low_reject_m > 0.0:
+        # Blocks below the first surface by more than ``low_reject_m`` are crater floors or far
+        # walls: a crater only lowers the returns, so the refit leaves them out.
+        low = inlier & (block_z_m < np.nan_to_num(g, nan=np.inf) - low_reject_m)
+        if low.any():
+            # Only blocks whose window holds a rejected block change: refit those alone.
+            redo = need & _dilate(low, r)
+            g = np.where(redo, _local_quadric(block_z_m, inlier & ~low, g0, redo, r, max(1.0, r / 1.5)), g)
     support = np.isfinite(g) & (np.abs(g - expected_z_m) < tolerance_m)
     n_support = int(support.sum())
     if n_support == 0:

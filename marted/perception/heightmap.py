@@ -253,7 +253,7 @@ def fit_ground(hm: HeightMap, params: DetectParams, ground_z_m: float, points_in
     occupied = (hm.count.reshape(g.nbx, g.bc, g.nby, g.bc) > 0).any(axis=(1, 3))
     needed = ndimage.binary_dilation(occupied, structure=EIGHT)
     G, support = surface_from_blocks(bz, bvalid, window, params.ground_inlier_m, ground_z_m,
-                                     params.ground_tolerance_m, needed)
+                                     params.ground_tolerance_m, needed, params.ground_low_reject_m)
     if support == 0:
         raise NoGroundError(f"no flat surface within {params.ground_tolerance_m} m of z = {ground_z_m}",
                             points_in, points_in - points_rejected)

@@ -25,6 +25,10 @@ FAR_RIM_M = 0.2
 SHADOW_WALK_M = 0.5
 # Bearing sectors of the sweep footprint (:func:`marted.perception.shadows.nearest_by_bearing`).
 BEARING_BINS = 720
+# Ground refit: blocks this far below the first ground surface are left out of the second (a
+# crater only lowers the returns; its far wall's tops, 1-3 cm down, otherwise pull the ground
+# toward them and hide the crater from the far-wall cue). About 4x the fit's 2 mm RMS.
+GROUND_LOW_REJECT_M = 0.008
 # Cells this close to the region's edge touch it (a wall's foot).
 REGION_EDGE_M = 0.15
 
@@ -74,6 +78,7 @@ class DetectParams:
     rim_min_lines: int
     hidden_max_bearing_deg: float
     hidden_crater_depth_m: float
+    ground_low_reject_m: float
     rim: RimParams
 
     @property
@@ -110,6 +115,7 @@ class DetectParams:
             rim_min_lines=pc.rim_min_lines,
             hidden_max_bearing_deg=pc.hidden_max_bearing_deg,
             hidden_crater_depth_m=pc.hidden_crater_depth_m,
+            ground_low_reject_m=GROUND_LOW_REJECT_M,
             rim=RimParams(pc.rim_shadow_min_gap_m, pc.rim_shadow_max_gap_m, pc.rim_min_height_m,
                           pc.rock_min_height_m, pc.rim_min_prominence_m, pc.rim_step_min_m, RIM_NEAR_M,
                           pc.shadow_max_range_m, pc.crater_min_depth_m, FAR_RIM_M),
