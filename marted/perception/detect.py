@@ -106,7 +106,7 @@ def _rocks(pts: FloatArray, res: Residuals, grid: CellGrid, params: DetectParams
         # returns are sparse), so returns below it there are no crater evidence.
         reach = round(params.crater_rock_clearance_m / params.cell_m)
         if reach > 0 and rock_kept.any():
-            near_rock = ndimage.binary_dilation(rock_kept, structure=EIGHT, iterations=reach)
+            near_rock = ndimage.maximum_filter(rock_kept, size=2 * reach + 1, mode="constant", cval=0)
     return Rocks(obstacles, footprints, rock_mask, near_rock)
 
 

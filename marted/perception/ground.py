@@ -221,8 +221,8 @@ def _fill_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
-    """Square dilation by ``r`` cells."""
-    return np.asarray(ndimage.binary_dilation(mask, structure=np.ones((2 * r + 1, 2 * r + 1), dtype=bool)))
+    """Square dilation by ``r`` cells (as ``binary_dilation`` with a square, but separable)."""
+    return np.asarray(ndimage.maximum_filter(mask, size=2 * r + 1, mode="constant", cval=0))
 
 
 def surface_from_blocks(block_z_m: FloatArray, block_valid: np.ndarray, window_blocks: int,
