@@ -198,7 +198,10 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig | DetectParams
     params = config if isinstance(config, DetectParams) else DetectParams.from_config(config)
     pts, n_in, rejected = checked_cloud(points_m, sensor_xyz_m, params.max_range_m, region)
     hm = height_map(pts, params)
-    G = fit_ground(hm, params, ground_z_m, n_in, rejected)
+    # The low-block refit is for bare clouds, whose far craters show only the far-wall cue; on
+    # ordered sweeps (rim shadows, lost beams) it grew a true crater by 140 false cells in a
+    # mission sweep (world 51), so they keep the single fit.
+    G = fit_ground(hm, params, ground_z_m, n_in, rejected, refit_low=sweep is None)
     res = residuals(pts, G, hm.grid, params, sensor_xyz_m)
     rocks = _rocks(pts, res, hm.grid, params, sensor_xyz_m)
     ev = _crater_evidence(hm, res, rocks, params, sensor_xyz_m)

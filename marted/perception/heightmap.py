@@ -245,15 +245,17 @@ def height_map(points_m: FloatArray, params: DetectParams) -> HeightMap:
 
 
 def fit_ground(hm: HeightMap, params: DetectParams, ground_z_m: float, points_in: int,
-               points_rejected: int) -> FloatArray:
-    """Step 2: ground height at every block centre; :class:`NoGroundError` without support."""
+               points_rejected: int, refit_low: bool = True) -> FloatArray:
+    """Step 2: ground height at every block centre; :class:`NoGroundError` without support.
+    ``refit_low``: fit again without the blocks ``ground_low_reject_m`` below the first fit."""
     g = hm.grid
     bz, bvalid = _block_values(hm.count, hm.sumz, hm.minz, hm.maxz, g.bc, params.flat_cell_spread_m)
     window = max(1, round(params.ground_window_m / g.block_m / 2.0))
     occupied = (hm.count.reshape(g.nbx, g.bc, g.nby, g.bc) > 0).any(axis=(1, 3))
     needed = ndimage.binary_dilation(occupied, structure=EIGHT)
     G, support = surface_from_blocks(bz, bvalid, window, params.ground_inlier_m, ground_z_m,
-                                     params.ground_tolerance_m, needed, params.ground_low_reject_m)
+                                     params.ground_tolerance_m, needed,
+                                     params.ground_low_reject_m if refit_low else 0.0)
     if support == 0:
         raise NoGroundError(f"no flat surface within {params.ground_tolerance_m} m of z = {ground_z_m}",
                             points_in, points_in - points_rejected)
