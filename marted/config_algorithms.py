@@ -140,6 +140,7 @@ class LocalizationConfig(Section):
 
 
 class PerceptionConfig(Section):
+    # Read by `marted detect --method` only; the daemon always runs the default detector.
     method: Literal["default", "thesis"] = "default"
     voxel_m: Annotated[float, Field(ge=0.001, le=1.0)] = 0.05
     tile_m: Annotated[float, Field(ge=0.05, le=50.0)] = 1.0

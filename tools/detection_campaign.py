@@ -10,7 +10,7 @@ obstacles on obstacle-free undulating terrain, and the random full-arena layouts
 crater in view within 3 m, centre within 100 mm). For every crater the default pipeline misses
 in the table it prints how far below the undisturbed ground any return in the crater lies: a
 few millimetres means the crater was hidden behind its rim, not overlooked. The mission scenes
-(:func:`marted.bench.cases_perception.mission_scene`) are sweeps as the daemon takes them in a
+(:func:`marted.bench.perception_scenes.mission_scene`) are sweeps as the daemon takes them in a
 mission: whole generated worlds, the rover pitched and rolled on the terrain anywhere in the
 start and obstacle zones, the gimbal reaching the sweep offsets as the daemon sends them (one
 per scan) and the servo deadband and slew let it; they count false obstacles and false CONCAVE
@@ -30,7 +30,8 @@ import time
 import numpy as np
 
 from marted.arena import ArenaMap
-from marted.bench.cases_perception import (
+from marted.bench.peers.thesis_detector import detect_sweep_by_method
+from marted.bench.perception_scenes import (
     THESIS_CRATER,
     THESIS_DISTANCES_M,
     THESIS_ROCK_HEIGHTS_M,
@@ -93,7 +94,7 @@ def main() -> int:
                 scene = thesis_scene(kind, size, d, seed)
                 t = scene.truth[0]
                 for method in tables:
-                    det = detect_sweep(scene.sweep, scene.config.perception, scene.region, method)
+                    det = detect_sweep_by_method(method, scene.sweep, scene.config.perception, scene.region)
                     ok = matches(det, t, detected_tolerance_m(t))
                     hits[method][d] += ok
                     if kind == "crater":
@@ -116,7 +117,7 @@ def main() -> int:
     false = 0
     for seed in range(args.empty):
         s = empty_scene(500 + seed)
-        false += len(detect_sweep(s.sweep, s.config.perception, s.region, "default").obstacles)
+        false += len(detect_sweep(s.sweep, s.config.perception, s.region).obstacles)
     print(f"\nobstacle-free undulating terrain: {false} false obstacles in {args.empty} sweeps")
     doc["empty_false_obstacles"] = false
 
@@ -126,7 +127,7 @@ def main() -> int:
     layout_missed: list[str] = []
     for seed in range(args.first_layout, args.first_layout + args.layouts):
         s = layout_scene(seed)
-        det = detect_sweep(s.sweep, s.config.perception, s.region, "default")
+        det = detect_sweep(s.sweep, s.config.perception, s.region)
         grid = mark_detection(arena_grid(ArenaMap.from_config(s.config.arena), 0.05), det)
         layout_false += false_obstacles(det, s.truth)
         for t in s.truth:

@@ -47,11 +47,8 @@ KNOWN_LONG_MODULES: dict[str, int] = {
     "drivers/hokuyo/client.py": 619,
     "drivers/hokuyo/codec.py": 720,
     "drivers/hokuyo/emulator.py": 947,
-    "marted/bench/cases_perception.py": 472,
     "marted/campaign.py": 519,
     "marted/io/recorder.py": 447,
-    "marted/perception/detect.py": 844,
-    "marted/perception/ground.py": 430,
     "marted/sim/world.py": 406,
 }
 # Module docstrings over MAX_DOCSTRING_LINES: path -> their length when allowlisted.
@@ -64,7 +61,6 @@ KNOWN_LONG_DOCSTRINGS: dict[str, int] = {
     "drivers/phidget/imu.py": 16,
     "marted/localization/tracker.py": 17,
     "marted/operator/protocol.py": 16,
-    "marted/perception/detect.py": 54,
     "marted/sim/raycast.py": 20,
 }
 

@@ -1,6 +1,6 @@
 """Mission sweeps: whole generated worlds, the rover anywhere in the start and obstacle zones.
 
-Sweeps as the daemon takes them in a mission (:func:`marted.bench.cases_perception.mission_scene`):
+Sweeps as the daemon takes them in a mission (:func:`marted.bench.perception_scenes.mission_scene`):
 the rover pitched and rolled on the terrain, the scan plane levelled with an attitude estimate a
 few tenths of a degree off, the daemon's sweep and assembly, the shipped default configuration.
 The full campaign (40 sweeps and more) is ``tools/detection_campaign.py --mission N``.
@@ -16,7 +16,7 @@ from __future__ import annotations
 import pytest
 
 from marted.arena import ArenaMap
-from marted.bench.cases_perception import (
+from marted.bench.perception_scenes import (
     Scene,
     in_view,
     marked,
@@ -25,9 +25,9 @@ from marted.bench.cases_perception import (
     mission_scene,
 )
 from marted.config import Config
-from marted.daemon import SWEEP_TAIL_SCANS
 from marted.perception.detect import detect_sweep
 from marted.perception.grid import arena_grid, mark_detection
+from marted.primitives import SWEEP_TAIL_SCANS
 
 SEEDS = (2, 4, 13, 51, 59, 60, 69, 104)
 
@@ -86,7 +86,7 @@ def test_far_shallow_craters_hidden_in_their_bowl_are_found() -> None:
     # Layouts 5, 22 and 24: craters 52-96 mm deep at 2.7-2.9 m. From 0.35 m their inside is a
     # hole in the returns; only the top of the far wall shows, 19-28 mm below the undisturbed
     # ground (under crater_min_depth_m against the fitted ground). The hidden-bowl cue finds them.
-    from marted.bench.cases_perception import layout_scene
+    from marted.bench.perception_scenes import layout_scene
 
     for seed in (5, 22, 24):
         s = layout_scene(seed)
@@ -105,9 +105,9 @@ def test_far_shallow_craters_hidden_in_their_bowl_are_found() -> None:
 def test_bearing_sectors_are_monotonic_around_the_sensor() -> None:
     import math
 
-    from marted.perception.detect import _bearing_bin
+    from marted.perception.shadows import bearing_bin
 
-    bins = [_bearing_bin(math.cos(a), math.sin(a), 720) for a in
+    bins = [bearing_bin(math.cos(a), math.sin(a), 720) for a in
             [math.radians(d) for d in range(0, 360, 5)]]
     assert bins == sorted(bins) and bins[0] == 0 and bins[-1] >= 700
-    assert _bearing_bin(0.0, 0.0, 720) == 0
+    assert bearing_bin(0.0, 0.0, 720) == 0
