@@ -1,33 +1,23 @@
 """Hokuyo UTM-30LX-EW over TCP: an asyncio SCIP 2.0 client implementing :class:`marted.hal.Lidar`.
 
-The client only moves bytes; framing, sums and decoding are in :mod:`.codec`. One reader task per
-connection cuts the stream into replies and routes them: a data reply of the MD stream (status
-99) becomes a :class:`LidarScan` in a small queue, any other reply resolves the command that is
-waiting for its echo. A connection lost (closed, reset, silent for ``silence_timeout_ms``) is
-re-opened by a named task with exponential backoff, repeating identification, time sync and the
-stream. A scan with a bad sum char is counted, logged and skipped; the stream goes on.
-
-Time sync sends QT first: TM0 is refused while a stream runs (UTM-30LX-EW specification, time
-adjust state), so a sensor left streaming by a dead host is stopped before the sync (a QT
-refused with 10 means it was left in time-adjust mode: TM2 ends that), and stream replies of a
-stream this connection did not ask for are dropped. A sensor that refuses TM0 (or any setup
-command) with status 10 is still booting: ``start()`` retries with bounded backoff for
-``boot_timeout_ms``. Any error status is a :class:`LidarRefused` (counted in ``stats.refusals``),
-never a malformed reply. The stream is ``[lidar] stream_command``: MD, or ME/ND/NE for
-intensities and every echo (``LidarScan.intensities``, ``echo_ranges_m``).
+The client only moves bytes (encoding in :mod:`.codec`, the connection's reader in :mod:`.link`).
+Stream scans (``[lidar] stream_command``: MD, or ME/ND/NE for intensities and every echo) land in
+a small queue; a lost connection is re-opened by a named task with exponential backoff, repeating
+identification, time sync and the stream. A scan with a bad sum char is counted and skipped.
+Time sync sends QT first, since TM0 is refused while a stream runs (UTM-30LX-EW specification,
+time-adjust state): a sensor left streaming by a dead host is stopped first (a QT refused with 10
+means it was left in time-adjust mode: TM2 ends that). TM0 refused with 10 means the sensor is
+booting: ``start()`` retries with bounded backoff for ``boot_timeout_ms``. Any error status is a
+:class:`LidarRefused` (counted in ``stats.refusals``), never a malformed reply.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
-from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any
 
-import numpy as np
 import structlog
 
 from marted.clock import Clock, sleep_until, within
@@ -38,47 +28,25 @@ from marted.messages import LidarScan
 from .codec import (
     DMIN_MM,
     FRONT_STEP,
-    MAX_ECHOES,
-    SCAN_FORMATS,
-    STATUS_MEANINGS,
+    STEP_COUNT,
     STEPS_PER_REV,
-    STREAM_CODES,
     ChecksumError,
     FramingError,
-    Reply,
-    ReplyFramer,
-    ScanData,
     ScipError,
-    SensorTimeMapper,
-    TimeSync,
     check_sum,
     decode_int,
-    decode_scan,
-    distances_to_ranges,
     encode_command,
-    estimate_time_offset,
     gd_params,
     md_params,
-    parse_info,
-    parse_reply,
 )
+from .link import LidarRefused, LidarStats, SensorNotReady, _Link, clip_for_log, strip_device
+from .replies import Reply, parse_info
+from .scans import SCAN_FORMATS, ScanData, decode_scan, to_lidar_scan
+from .timesync import SensorTimeMapper, TimeSync, estimate_time_offset
 
 SCAN_QUEUE_SCANS = 8  # about 200 ms of scans; a slower consumer gets the newest ones
 SINGLE_SCAN_CODES = frozenset(code for code, f in SCAN_FORMATS.items() if not f.stream)
 
-
-class LidarRefused(DeviceError):
-    """The sensor answered a well-formed reply with an error status: it refused the command."""
-
-    def __init__(self, device: str, command: str, status: str) -> None:
-        self.command = command
-        self.status = status
-        meaning = STATUS_MEANINGS.get(status, "unknown status")
-        super().__init__(device, f"{command!r} refused with status {status!r} ({meaning})")
-
-
-class SensorNotReady(LidarRefused):
-    """TM0 refused with status 10 outside a stream: the sensor is still booting."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,163 +88,6 @@ class SensorInfo:
         return 60.0 / max(1, self._int("SCAN", 2400))
 
 
-@dataclass
-class LidarStats:
-    """Counters of what the client saw (mutable, read them any time)."""
-
-    scans: int = 0
-    checksum_errors: int = 0
-    protocol_errors: int = 0
-    refusals: int = 0  # well-formed replies with an error status
-    boot_waits: int = 0  # start() attempts that found the sensor booting
-    foreign_scans: int = 0  # stream replies of a stream this connection did not ask for
-    unexpected_replies: int = 0
-    scans_dropped: int = 0  # the consumer was slower than the sensor
-    disconnects: int = 0
-    reconnects: int = 0
-    reconnect_failures: int = 0
-    clock_corrections: int = 0
-
-
-class _Link:
-    """One TCP connection: the reader task, the commands waiting for replies, the stream flag."""
-
-    def __init__(self, lidar: HokuyoLidar, reader: asyncio.StreamReader,
-                 writer: asyncio.StreamWriter) -> None:
-        self._lidar = lidar
-        self._reader = reader
-        self._writer = writer
-        self._framer = ReplyFramer()
-        self._pending: deque[tuple[bytes, asyncio.Future[Reply]]] = deque()
-        self.streaming = False
-        # Echo prefix (code + first 11 param chars) of the stream this link asked for: stream
-        # replies of any other (one a dead host left running) are not this client's scans.
-        self.stream_prefix: bytes | None = None
-        self.reason: DeviceError | None = None
-        self._closed = asyncio.Event()
-        self._task = asyncio.create_task(self._read_loop(), name="hokuyo-reader")
-
-    @property
-    def is_closed(self) -> bool:
-        return self._closed.is_set()
-
-    async def wait_closed(self) -> DeviceError:
-        await self._closed.wait()
-        assert self.reason is not None
-        return self.reason
-
-    async def request(self, command: bytes) -> Reply:
-        """Send one command line and wait for the reply that echoes it."""
-        lidar = self._lidar
-        if self.reason is not None:
-            raise type(self.reason)(lidar.device, _message(self.reason))
-        echo = command.rstrip(b"\n")
-        future: asyncio.Future[Reply] = asyncio.get_running_loop().create_future()
-        entry = (echo, future)
-        self._pending.append(entry)
-        try:
-            self._writer.write(command)
-            await self._writer.drain()
-            return await within(future, lidar.silence_s)
-        except TimeoutError as err:
-            raise DeviceTimeout(lidar.device, f"no reply to {echo.decode()!r} within "
-                                              f"{lidar.silence_s * 1000:.0f} ms") from err
-        except (ConnectionError, OSError) as err:
-            raise DeviceDetached(lidar.device, f"connection lost while sending {echo.decode()!r}: {err}") from err
-        finally:
-            with contextlib.suppress(ValueError):
-                self._pending.remove(entry)
-            if not future.done():
-                future.cancel()
-
-    async def close(self) -> None:
-        if not self._task.done():
-            self._task.cancel()
-        await asyncio.wait([self._task])
-        self._finish(DeviceDetached(self._lidar.device, "closed by the host"))
-        with contextlib.suppress(ConnectionError, OSError):
-            await self._writer.wait_closed()
-
-    def _finish(self, reason: DeviceError) -> None:
-        if self.reason is None:
-            self.reason = reason
-        for _, future in self._pending:
-            if not future.done():
-                future.set_exception(type(reason)(self._lidar.device, _message(reason)))
-        self._writer.close()
-        self._closed.set()
-
-    async def _read_loop(self) -> None:
-        lidar = self._lidar
-        reason: DeviceError
-        try:
-            while True:
-                try:
-                    data = await within(self._reader.read(65536), lidar.silence_s)
-                except TimeoutError:
-                    if self.streaming or self._pending:
-                        reason = DeviceTimeout(lidar.device, f"silent for {lidar.silence_s * 1000:.0f} ms")
-                        break
-                    continue
-                if not data:
-                    reason = DeviceDetached(lidar.device, "connection closed by the sensor")
-                    break
-                for item in self._framer.feed(data):
-                    if isinstance(item, FramingError):
-                        lidar._protocol_error(item, b"")
-                    else:
-                        self._dispatch(item)
-        except (ConnectionError, OSError) as err:
-            reason = DeviceDetached(lidar.device, f"connection lost: {err}")
-        # A silent or broken peer: drop the connection so the reconnect task takes over.
-        self._finish(reason)
-
-    def _dispatch(self, raw: bytes) -> None:
-        lidar = self._lidar
-        echo = raw.split(b"\n", 1)[0]
-        try:
-            reply = parse_reply(raw)
-        except ScipError as err:
-            if isinstance(err, ChecksumError):
-                lidar._checksum_error(err, echo)
-            else:
-                lidar._protocol_error(err, echo)
-            self._fail_pending(echo, err)
-            return
-        if reply.status == "99" and reply.code in STREAM_CODES:
-            if self.stream_prefix is not None and reply.echo.startswith(self.stream_prefix):
-                lidar._on_stream_reply(reply)
-            else:
-                lidar.stats.foreign_scans += 1
-            return
-        for e, future in self._pending:
-            if e == reply.echo and not future.done():
-                future.set_result(reply)
-                return
-        lidar.stats.unexpected_replies += 1
-        lidar._log.warning("lidar unexpected reply", echo=echo[:32].decode("ascii", "replace"),
-                           status=reply.status)
-
-    def _fail_pending(self, echo: bytes, err: ScipError) -> None:
-        for e, future in self._pending:
-            if e == echo and not future.done():
-                future.set_exception(err)
-                return
-
-
-# Garbage on the wire can make an error message kilobytes long: logs get the start and a count.
-LOG_TEXT_CHARS = 80
-
-
-def clip_for_log(text: str, limit: int = LOG_TEXT_CHARS) -> str:
-    """``text`` cut to ``limit`` chars, with how long it was when cut."""
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} chars)"
-
-
-def _message(err: DeviceError) -> str:
-    text = str(err)
-    prefix = f"{err.device}: "
-    return text[len(prefix):] if text.startswith(prefix) else text
 
 
 class HokuyoLidar:
@@ -288,8 +99,7 @@ class HokuyoLidar:
     for tools and tests.
     """
 
-    def __init__(self, config: Config, clock: Clock, rig: Any = None) -> None:
-        del rig  # a real sensor needs no simulator
+    def __init__(self, config: Config, clock: Clock) -> None:
         self._cfg = config.lidar
         self._clock = clock
         self.device = f"lidar {self._cfg.host}:{self._cfg.port}"
@@ -361,7 +171,7 @@ class HokuyoLidar:
         except TimeoutError as err:
             waited = f"no scan for {self.silence_s * 1000:.0f} ms"
             if self._link is None and isinstance(self._loss_reason, DeviceDetached):
-                raise DeviceDetached(self.device, f"{waited}: {_message(self._loss_reason)}; "
+                raise DeviceDetached(self.device, f"{waited}: {strip_device(self._loss_reason)}; "
                                                   "reconnecting") from err
             raise DeviceTimeout(self.device, waited) from err
 
@@ -374,7 +184,7 @@ class HokuyoLidar:
         parameters = parse_info(self._ok(await link.request(encode_command("PP"))))
         state = parse_info(self._ok(await link.request(encode_command("II"))))
         info = SensorInfo(version, parameters, state)
-        amin, amax = info._int("AMIN", 0), info._int("AMAX", 1080)
+        amin, amax = info._int("AMIN", 0), info._int("AMAX", STEP_COUNT - 1)
         if not amin <= self._cfg.first_step <= self._cfg.last_step <= amax:
             raise DeviceError(self.device, f"{info.model or 'sensor'} measures steps {amin}..{amax}; "
                                            f"[lidar] first_step/last_step ask for "
@@ -477,7 +287,7 @@ class HokuyoLidar:
     def _require_link(self) -> _Link:
         link = self._link
         if link is None or link.is_closed:
-            reason = f" ({_message(self._loss_reason)})" if self._loss_reason else ""
+            reason = f" ({strip_device(self._loss_reason)})" if self._loss_reason else ""
             raise DeviceDetached(self.device, f"not connected{reason}")
         return link
 
@@ -537,7 +347,7 @@ class HokuyoLidar:
                 self._link = None
                 self._loss_reason = reason
                 self.stats.disconnects += 1
-                self._log.warning("lidar connection lost", reason=clip_for_log(_message(reason)))
+                self._log.warning("lidar connection lost", reason=clip_for_log(strip_device(reason)))
             await asyncio.sleep(backoff_s)
             try:
                 await self._open()
@@ -569,44 +379,16 @@ class HokuyoLidar:
 
     def _to_scan(self, data: ScanData, arrival_s: float) -> LidarScan:
         info = self.info
-        ares = info.steps_per_rev if info else STEPS_PER_REV
-        front = info.front_step if info else FRONT_STEP
-        step_rad = 2.0 * math.pi / ares
-        req = data.request
-        cluster = max(1, req.cluster)
         if self._sensor_clock is None:
             t_s = arrival_s
         else:
             t_s = self._sensor_clock.to_host_s(data.timestamp_ms, arrival_s)
             self.stats.clock_corrections = self._sensor_clock.corrections
-        dmin_mm = info.dmin_mm if info else DMIN_MM
-        ranges_m, codes = distances_to_ranges(data.values, dmin_mm)
-        intensities = None if data.intensities is None else data.intensities.astype(np.float64)
-        echo_ranges_m = echo_intensities = None
-        if data.echoes is not None:
-            echo_mm = np.zeros((len(data.echoes), MAX_ECHOES), dtype=np.uint32)
-            for k, step in enumerate(data.echoes):
-                echo_mm[k, :len(step)] = step
-            echo_ranges_m = np.where(echo_mm >= dmin_mm, echo_mm * 1e-3, np.nan)
-            if data.echo_intensities is not None:
-                echo_intensities = np.zeros(echo_mm.shape, dtype=np.float64)
-                for k, step in enumerate(data.echo_intensities):
-                    echo_intensities[k, :len(step)] = step
         self.stats.scans += 1
-        return LidarScan(
-            t_s=t_s,
-            device_t_ms=data.timestamp_ms,
-            first_step=req.first_step,
-            # A cluster of c steps is reported at its middle.
-            angle_min_rad=(req.first_step + 0.5 * (cluster - 1) - front) * step_rad,
-            angle_increment_rad=cluster * step_rad,
-            ranges_m=ranges_m,
-            codes=codes,
-            scan_period_s=info.scan_period_s if info else 0.025,
-            intensities=intensities,
-            echo_ranges_m=echo_ranges_m,
-            echo_intensities=echo_intensities,
-        )
+        if info is None:
+            return to_lidar_scan(data, t_s)
+        return to_lidar_scan(data, t_s, steps_per_rev=info.steps_per_rev, front_step=info.front_step,
+                             dmin_mm=info.dmin_mm, scan_period_s=info.scan_period_s)
 
     def _checksum_error(self, err: ChecksumError, echo: bytes) -> None:
         self.stats.checksum_errors += 1

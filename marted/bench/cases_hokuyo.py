@@ -7,24 +7,19 @@ from collections.abc import Callable
 import numpy as np
 
 from marted.bench import BenchCase
+from marted.geometry import LIDAR_STEPS
 
 
 def _setup_decode_md_scan() -> Callable[[], object]:
     # marted.drivers is mapped onto drivers/ by the package layout, which mypy cannot follow.
-    from marted.drivers.hokuyo.codec import (
-        decode_scan,
-        distances_to_ranges,
-        encode_reply,
-        encode_scan_data,
-        encode_values,
-        md_params,
-        parse_reply,
-    )
+    from marted.drivers.hokuyo.codec import encode_values, md_params
+    from marted.drivers.hokuyo.replies import encode_reply, parse_reply
+    from marted.drivers.hokuyo.scans import decode_scan, distances_to_ranges, encode_scan_data
 
     rng = np.random.default_rng(0)
-    mm = rng.integers(23, 30_000, size=1081)
-    mm[rng.random(1081) < 0.05] = 1  # some "no object" steps
-    echo = ("MD" + md_params(0, 1080)).encode("ascii")
+    mm = rng.integers(23, 30_000, size=LIDAR_STEPS)
+    mm[rng.random(LIDAR_STEPS) < 0.05] = 1  # some "no object" steps
+    echo = ("MD" + md_params(0, LIDAR_STEPS - 1)).encode("ascii")
     raw = encode_reply(echo, "99", encode_scan_data(12_345_678, encode_values(mm, 3)))
 
     def decode() -> object:

@@ -15,9 +15,10 @@ import pytest
 
 from marted.clock import LoopClock
 from marted.config import Config
-from marted.drivers.hokuyo.client import HokuyoLidar, LidarRefused, SensorNotReady
+from marted.drivers.hokuyo.client import HokuyoLidar
 from marted.drivers.hokuyo.codec import TIMESTAMP_MODULUS
 from marted.drivers.hokuyo.emulator import ScipEmulator, SyntheticScanSource, echo_model
+from marted.drivers.hokuyo.link import LidarRefused, SensorNotReady
 from marted.messages import LidarScan, RangeCode
 
 

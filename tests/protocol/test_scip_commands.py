@@ -17,17 +17,10 @@ import numpy.typing as npt
 import pytest
 
 from marted.clock import ManualClock
-from marted.drivers.hokuyo.codec import (
-    STEP_RAD,
-    decode_scan,
-    encode_int,
-    encode_reply,
-    encode_scan_data,
-    parse_info,
-    parse_reply,
-    sum_char,
-)
+from marted.drivers.hokuyo.codec import STEP_RAD, encode_int, sum_char
 from marted.drivers.hokuyo.emulator import PP_REPLY, ScipEmulator, echo_model
+from marted.drivers.hokuyo.replies import encode_reply, parse_info, parse_reply
+from marted.drivers.hokuyo.scans import decode_scan, encode_scan_data
 
 
 class FixedSource:

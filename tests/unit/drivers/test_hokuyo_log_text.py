@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from marted.drivers.hokuyo.client import LOG_TEXT_CHARS, clip_for_log
+from marted.drivers.hokuyo.link import LOG_TEXT_CHARS, clip_for_log
 
 
 def test_long_error_text_is_cut_with_its_length() -> None:

@@ -1,0 +1,178 @@
+"""Where the SCIP emulator's scans come from: the simulated arena, or an analytic room.
+
+A source measures on the injected clock's 25 ms grid (2400 rpm, PP ``SCAN:2400``) and returns
+1081 distances in mm with SCIP error values (1..5, below DMIN) where there is no distance.
+:class:`SimScanSource` ray-casts the simulator's LIDAR at the rig's pose at each scan's own time;
+:class:`SyntheticScanSource` is an empty rectangular room for tests and benches.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+from marted.clock import Clock, sleep_until
+from marted.messages import RangeCode
+
+from .codec import (
+    DMIN_MM,
+    FRONT_STEP,
+    STEP_COUNT,
+    STEP_RAD,
+)
+
+SCAN_PERIOD_S = 0.025  # 2400 rpm
+MAX_DISTANCE_MM = 60_000  # PP DMAX
+
+_SCIP_CODES = {RangeCode.NO_OBJECT: 1, RangeCode.TOO_NEAR: 2, RangeCode.MEASUREMENT_ERROR: 3,
+               RangeCode.OUT_OF_RANGE_NEAR: 4, RangeCode.OTHER: 5}
+
+
+@runtime_checkable
+class ScanSource(Protocol):
+    """Where the emulator's scans come from.
+
+    ``next_scan`` waits (on the injected clock) until the next scan is measured and returns its
+    time in ms on that clock (the emulator maps it into the 24-bit counter) and 1081 distances
+    in mm, with SCIP error values (1..5, below DMIN) where there is no distance.
+    """
+
+    async def next_scan(self) -> tuple[int, list[int] | npt.NDArray[np.integer]]: ...
+
+
+def source_link_down(source: ScanSource, t_s: float) -> bool:
+    """A source may also have ``link_down(t_s) -> bool`` (the simulator's disconnect window):
+    while it is true the emulator drops its client and refuses connections."""
+    check = getattr(source, "link_down", None)
+    return bool(check(t_s)) if callable(check) else False
+
+
+def _next_boundary_s(clock: Clock, period_s: float, last_s: float) -> float:
+    """The next scan time on the ``k * period`` grid after now, and always a whole period after
+    the last one: a clock a few ulps short of a boundary (time standing on a timer asyncio ran
+    early) must never measure the same scan twice."""
+    k = math.floor(clock.now_s() / period_s + 1e-6) + 1
+    return max(k * period_s, last_s + period_s)
+
+
+def ranges_to_distances(ranges_m: npt.ArrayLike, codes: npt.ArrayLike) -> npt.NDArray[np.uint32]:
+    """SCIP distances in mm from metres (NaN invalid) and :class:`RangeCode` values.
+
+    A valid range is rounded to whole mm (the sensor's resolution) and kept at or above DMIN so
+    it can never be mistaken for an error code; an invalid one becomes its SCIP error value.
+    """
+    r = np.asarray(ranges_m, dtype=np.float64)
+    c = np.asarray(codes).astype(np.int64)
+    valid = (c == RangeCode.VALID) & np.isfinite(r)
+    mm = np.clip(np.rint(np.where(valid, r, 0.0) * 1000.0), DMIN_MM, MAX_DISTANCE_MM)
+    errors = np.where((c >= 1) & (c <= 5), c, _SCIP_CODES[RangeCode.OTHER])
+    return np.where(valid, mm, errors).astype(np.uint32)
+
+
+class SyntheticScanSource:
+    """Analytic scans of an empty rectangular room from a slowly turning sensor (deterministic).
+
+    For tests and bench work without the simulator: the sensor stands at ``(x_m, y_m)`` inside a
+    ``length_m`` x ``width_m`` rectangle and turns at ``turn_rate_rad_s``, so successive scans
+    differ. Every 101st step carries an error code (cycling 1..5) so error values are exercised.
+    """
+
+    def __init__(self, clock: Clock, *, length_m: float = 7.38, width_m: float = 3.78,
+                 x_m: float = 1.0, y_m: float = 1.5, turn_rate_rad_s: float = 0.2,
+                 period_s: float = SCAN_PERIOD_S) -> None:
+        self._clock = clock
+        self.length_m, self.width_m = length_m, width_m
+        self.x_m, self.y_m = x_m, y_m
+        self.turn_rate_rad_s = turn_rate_rad_s
+        self.period_s = period_s
+        self._last_s = -math.inf
+
+    def distances_at(self, t_s: float) -> npt.NDArray[np.uint32]:
+        yaw = self.turn_rate_rad_s * t_s
+        a = yaw + (np.arange(STEP_COUNT) - FRONT_STEP) * STEP_RAD
+        dx, dy = np.cos(a), np.sin(a)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tx = np.where(dx > 0, (self.length_m - self.x_m) / dx, np.where(dx < 0, -self.x_m / dx, np.inf))
+            ty = np.where(dy > 0, (self.width_m - self.y_m) / dy, np.where(dy < 0, -self.y_m / dy, np.inf))
+        r = np.minimum(tx, ty)
+        codes = np.zeros(STEP_COUNT, dtype=np.uint8)
+        marked = np.arange(0, STEP_COUNT, 101)
+        codes[marked] = (marked // 101) % 5 + 1
+        return ranges_to_distances(r, codes)
+
+    async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32]]:
+        t_s = self._last_s = _next_boundary_s(self._clock, self.period_s, self._last_s)
+        await sleep_until(self._clock, t_s)
+        return round(t_s * 1000.0), self.distances_at(t_s)
+
+
+@dataclass(frozen=True, slots=True)
+class SimScanRecord:
+    """One scan as simulated and as sent: metres and codes from the model, mm on the wire."""
+
+    t_ms: int
+    ranges_m: npt.NDArray[np.float64]
+    codes: npt.NDArray[np.uint8]
+    distances_mm: npt.NDArray[np.uint32]
+
+
+class SimScanSource:
+    """Scans of the simulated arena: the rig's LIDAR pose at each 25 ms boundary, ray-cast.
+
+    ``rig`` is a :class:`marted.sim.rig.SimRig`; its clock, ``sim.lidar`` settings and LIDAR
+    noise stream are used unless given, so a run is repeatable for a seed. Ranges come from
+    :func:`marted.sim.lidar_model.simulate_scan` over all 1081 steps. ``history`` > 0 keeps that
+    many of the latest scans as :class:`SimScanRecord` (for checks against the wire).
+    """
+
+    def __init__(self, rig: Any, clock: Clock | None = None, lidar_cfg: Any = None, *,
+                 rng: np.random.Generator | None = None, period_s: float = SCAN_PERIOD_S,
+                 history: int = 0) -> None:
+        self._rig = rig
+        self._clock: Clock = clock if clock is not None else rig.clock
+        self._lidar_cfg = lidar_cfg if lidar_cfg is not None else rig.config.sim.lidar
+        self._rng: np.random.Generator = rng if rng is not None else rig.lidar_rng
+        self.period_s = period_s
+        self.history: list[SimScanRecord] = []
+        self._history_max = history
+        self._last_s = -math.inf
+
+    def link_down(self, t_s: float) -> bool:
+        """Inside the ``sim.faults.lidar_disconnect_at_s`` window of the rig."""
+        fault = getattr(self._rig, "lidar_fault", None)
+        return bool(fault.active(t_s)) if fault is not None else False
+
+    def scan_at(self, t_s: float) -> SimScanRecord:
+        from marted.sim.lidar_model import simulate_scan
+
+        rig = self._rig
+        if hasattr(rig, "sensor_pose_at"):
+            R, p = rig.sensor_pose_at(t_s)  # the pose at the scan's own time, not "now"
+        else:
+            rig.advance_to(t_s)
+            R, p = rig.sensor_pose_now()
+        ranges_m, codes = simulate_scan(rig.world, R, p, self._rng, self._lidar_cfg, 0, STEP_COUNT - 1)
+        return SimScanRecord(round(t_s * 1000.0), np.asarray(ranges_m, dtype=np.float64),
+                             np.asarray(codes, dtype=np.uint8), ranges_to_distances(ranges_m, codes))
+
+    def warm_up(self) -> None:
+        """Cast one scan with a throwaway noise stream (imports, caches), so the first real one
+        costs what every other does; the seeded LIDAR noise is left untouched."""
+        from marted.sim.lidar_model import simulate_scan
+
+        R, p = self._rig.sensor_pose_now()
+        simulate_scan(self._rig.world, R, p, np.random.default_rng(0), self._lidar_cfg, 0, STEP_COUNT - 1)
+
+    async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32]]:
+        t_s = self._last_s = _next_boundary_s(self._clock, self.period_s, self._last_s)
+        await sleep_until(self._clock, t_s)
+        record = self.scan_at(t_s)
+        if self._history_max:
+            self.history.append(record)
+            del self.history[:-self._history_max]
+        return record.t_ms, record.distances_mm
+
