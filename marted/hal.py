@@ -102,13 +102,19 @@ def _factory(seam: str, name: str) -> Any:
     return getattr(importlib.import_module(module_name), attr)
 
 
+def _make(seam: str, name: str, config: Config, clock: Clock, rig: Any) -> Any:
+    """A real driver takes (config, clock); only a simulator backend takes the rig."""
+    factory = _factory(seam, name)
+    return factory(config, clock, rig) if name == "sim" else factory(config, clock)
+
+
 def open_imu(config: Config, clock: Clock, rig: Any = None) -> Imu:
     """Build only the IMU named in ``config.backends`` (gyro zeroing needs nothing else)."""
     if rig is None and config.backends.imu == "sim":
         from marted.sim.rig import SimRig
 
         rig = SimRig.from_config(config, clock)
-    imu: Imu = _factory("imu", config.backends.imu)(config, clock, rig)
+    imu: Imu = _make("imu", config.backends.imu, config, clock, rig)
     return imu
 
 
@@ -120,9 +126,9 @@ def open_devices(config: Config, clock: Clock, rig: Any = None) -> Devices:
 
         rig = SimRig.from_config(config, clock)
     return Devices(
-        imu=_factory("imu", b.imu)(config, clock, rig),
-        gimbal=_factory("gimbal", b.gimbal)(config, clock, rig),
-        lidar=_factory("lidar", b.lidar)(config, clock, rig),
-        drive=_factory("drive", b.drive)(config, clock, rig),
+        imu=_make("imu", b.imu, config, clock, rig),
+        gimbal=_make("gimbal", b.gimbal, config, clock, rig),
+        lidar=_make("lidar", b.lidar, config, clock, rig),
+        drive=_make("drive", b.drive, config, clock, rig),
         rig=rig,
     )

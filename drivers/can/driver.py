@@ -176,7 +176,7 @@ _ERROR_LOG_INTERVAL_S = 10.0
 class CanDrive:
     """Skid-steer drive over CAN (see the module docstring for when the wheels are stopped)."""
 
-    def __init__(self, config: Config, clock: Clock, rig: Any = None) -> None:
+    def __init__(self, config: Config, clock: Clock) -> None:
         self._cfg = config.can
         self._clock = clock
         self._period_s = config.tasks.drive_period_ms / 1000.0

@@ -167,7 +167,7 @@ class _Detached:
 class PhidgetImu:
     """Phidgets 1044 PhidgetSpatial Precision 3/3/3 behind the :class:`marted.hal.Imu` seam."""
 
-    def __init__(self, config: Config, clock: Clock, rig: Any = None, *,
+    def __init__(self, config: Config, clock: Clock, *,
                  channel_factory: Callable[[], Any] | None = None) -> None:
         self._cfg = config.imu
         self._clock = clock

@@ -84,7 +84,7 @@ class _Axis:
 class PhidgetGimbal:
     """Roll (outer) and pitch (inner) servos of the SPT200TR mount behind the Gimbal seam."""
 
-    def __init__(self, config: Config, clock: Clock, rig: Any = None, *,
+    def __init__(self, config: Config, clock: Clock, *,
                  channel_factory: Callable[[], Any] | None = None) -> None:
         self._cfg: GimbalConfig = config.gimbal
         self._clock = clock
