@@ -192,7 +192,7 @@ class HokuyoLidar:
         self.info = info
         return info
 
-    async def sync_time(self, samples: int = 5) -> TimeSync:
+    async def sync_time(self, samples: int = 16) -> TimeSync:
         """Offset of the sensor counter against the host clock (QT, TM0, ``samples`` x TM1, TM2).
 
         QT first, since TM0 is refused while a stream runs; a stream this client had running is

@@ -17,8 +17,9 @@ from marted.drivers.hokuyo.emulator import ScipEmulator, SimScanSource, Syntheti
 CLOCK_CHECK_S = 150.0  # tools/lidar_clock_check.py runs the full 10 minutes
 
 
-def test_scan_times_follow_a_drifting_jittering_sensor_through_boot_and_reboot() -> None:
-    r = run_clock_check(CLOCK_CHECK_S, drift_ppm=50.0, send_delay_ms=(0.5, 0.4), boot_s=2.0, seed=0)
+@pytest.mark.parametrize("drift_ppm", [-50.0, 50.0])
+def test_scan_times_follow_a_drifting_jittering_sensor_through_boot_and_reboot(drift_ppm: float) -> None:
+    r = run_clock_check(CLOCK_CHECK_S, drift_ppm=drift_ppm, send_delay_ms=(0.5, 0.4), boot_s=2.0, seed=0)
     assert r.reboots == 1 and r.segments == 2  # streamed after the boot and after the reboot
     assert r.boot_waits >= 1 and r.reconnects >= 1
     assert r.scans_received >= 0.95 * CLOCK_CHECK_S / 0.025
@@ -26,6 +27,14 @@ def test_scan_times_follow_a_drifting_jittering_sensor_through_boot_and_reboot()
     assert r.protocol_errors == 0 and r.checksum_errors == 0
     assert r.error_p99_ms <= 1.0, r.lines()
     assert abs(r.error_p50_ms) <= 0.5, r.lines()
+
+
+@pytest.mark.slow
+def test_ten_minutes_at_a_slow_crystal_stay_within_a_millisecond() -> None:
+    """The issue's figure: 10 minutes, -50 ppm, 0.5 +- 0.4 ms send delay (seed 1, not tuned on)."""
+    r = run_clock_check(600.0, drift_ppm=-50.0, send_delay_ms=(0.5, 0.4), boot_s=2.0, seed=1)
+    assert r.missing == 0 and r.protocol_errors == 0 and r.checksum_errors == 0
+    assert r.error_p99_ms <= 1.0, r.lines()
 
 
 def test_the_counter_runs_fast_by_the_drift() -> None:

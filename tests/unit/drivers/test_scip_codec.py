@@ -241,6 +241,7 @@ def test_time_offset_estimate_against_a_simulated_sensor_clock() -> None:
             host_s = read_s + down_s + 0.001
         sync = estimate_time_offset(samples)
         assert abs(sync.offset_s - true_offset_s) <= 0.5 * sync.round_trip_s + 0.0006
+        assert abs(sync.offset_s - true_offset_s) <= sync.bound_s + 1e-12  # the intersection holds the truth
     with pytest.raises(EncodingError):
         estimate_time_offset([])
 
@@ -274,7 +275,9 @@ def test_time_mapper_never_stamps_a_scan_after_its_arrival() -> None:
     mapper = SensorTimeMapper(TimeSync(offset_s=10.0, sensor_ms=0, round_trip_s=0.0, samples=1))
     assert mapper.to_host_s(1000, arrival_s=10.9) == 10.9  # the sync was 0.1 s off
     assert mapper.corrections == 1
-    assert mapper.to_host_s(1025, arrival_s=10.95) == pytest.approx(10.925)
+    # The offset is now the latest the arrival allows for sensor time 1000 ms (not 1000.5): the
+    # next stamp maps to 25 ms later plus the half ms of its truncation.
+    assert mapper.to_host_s(1025, arrival_s=10.95) == pytest.approx(10.9255)
 
 
 # -- properties --------------------------------------------------------------------------------
