@@ -1,28 +1,17 @@
 """The drive over CAN: :class:`CanDrive` implements :class:`marted.hal.Drive` with python-can.
 
-The daemon hands in wheel speeds with :meth:`CanDrive.send`; a periodic task (period
-``tasks.drive_period_ms``) puts the latest one on the bus with a fresh rolling counter and CRC,
-and a reader task decodes odometry, speeds, status and heartbeats. The drive stops (zero speed,
-enable off) whenever it cannot vouch for the wheels:
-
-* the daemon stopped updating the command (driver deadman, ``can.command_timeout_ms``);
-* a controller stream is not fresh: a frame is fresh only if its rolling counter advanced (per
-  frame type), so a controller that is silent (``odometry_stale``, ...) or stuck repeating its
-  last frames (``odometry_counter_stuck``, ...) stops the drive after ``can.odometry_timeout_ms``
-  (odometry, speeds) or ``can.status_timeout_ms`` (status) until advancing frames come back;
-* bus-off: held, and the bus reopened with exponential backoff, until the controller is heard
-  again (sends failing meanwhile do not extend the hold); error-passive, a failed send or a dead
-  reader: held for ``can.fault_hold_ms`` and until the controller is heard (a dead reader is
-  reopened with backoff too);
-* the controller reports a hard fault (overcurrent, overtemperature, undervoltage, encoder).
-
-Other error frames (warnings, bus errors, lost arbitration) are counted per kind in
-:meth:`CanDrive.stats` and logged at most every 10 s a kind; they do not hold the wheels.
-Identical payloads under an advancing counter are fresh: the DBC defines staleness by the
-counter alone, and a wheel at rest legitimately repeats its travel and speed.
-
-Every reason is listed in :attr:`WheelOdometry.faults` and logged when it starts and ends. The
-controller runs its own 250 ms deadman as well, so wheels stop even if this process dies.
+The daemon hands in wheel speeds with :meth:`CanDrive.send`; a periodic task puts the latest one
+on the bus with a fresh rolling counter and CRC, and a reader (:mod:`.bus`) delivers odometry,
+speeds, status and heartbeats. The drive stops (zero speed, enable off) whenever it cannot vouch
+for the wheels: the command is older than ``can.command_timeout_ms``; a controller stream is not
+fresh (a frame is fresh only if its rolling counter advanced, so a silent controller and a stuck
+one repeating its frames both fault within ``can.odometry_timeout_ms``); bus-off or error-passive
+(SocketCAN error frames), a failed send or a dead reader (held ``can.fault_hold_ms`` and until
+the controller is heard; the bus is reopened with backoff); the controller reports a hard fault.
+A bus that reports no errors (slcan: python-can drops the adapter's status lines) and goes
+silent while commanding is reopened with backoff too, which restarts the adapter's controller.
+Other error frames are counted per kind and logged at most every 10 s; they do not hold the
+wheels. The controller's own 250 ms deadman stops the wheels if this process dies.
 """
 
 from __future__ import annotations
@@ -31,9 +20,7 @@ import asyncio
 import contextlib
 import logging
 import math
-import threading
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import can
 
@@ -41,12 +28,11 @@ from marted.clock import sleep_until
 from marted.errors import DeviceNotFound
 from marted.messages import DriveCommand, WheelOdometry
 
-from ..blocking import run_blocking
+from .bus import BusPort, open_bus_async
 from .codec import (
     CONTROLLER_STATUS_ID,
     DRIVE_COMMAND_ID,
     HEARTBEAT_BASE_ID,
-    HOLDING_BUS_CONDITIONS,
     WHEEL_ODOMETRY_ID,
     WHEEL_SPEED_ID,
     CodecError,
@@ -58,119 +44,20 @@ from .codec import (
     NmtState,
     WheelOdometryFrame,
     WheelSpeedFrame,
-    decode_error_frame,
     wrap_delta,
 )
+from .errorframes import HOLDING_BUS_CONDITIONS, decode_error_frame
+from .health import DriveStats, ErrorFrameCounter, must_stop
 
 if TYPE_CHECKING:
     from marted.clock import Clock
-    from marted.config import CanConfig, Config
+    from marted.config import Config
 
 log = logging.getLogger(__name__)
 
-# Controller faults after which the driver holds the wheels; the others only inform.
-HARD_CONTROLLER_FAULTS = frozenset(
-    {"overcurrent_left", "overcurrent_right", "overtemperature", "undervoltage", "encoder_left",
-     "encoder_right"}
-)
 _SEND_TIMEOUT_S = 0.01
-_READER_POLL_S = 0.05
-
-_HINTS = {
-    "socketcan": "bring the interface up outside the daemon (systemd-networkd [CAN] BitRate=, RestartSec=, or "
-                 "`ip link set {channel} up type can bitrate {bitrate} restart-ms 100`) and check can.channel",
-    "slcan": "plug in the USB-CAN adapter and set can.channel to its serial port (e.g. /dev/ttyACM0) "
-             "or a socket://host:port URL",
-    "virtual": "check can.channel",
-    "udp_multicast": "check can.channel (a multicast group such as 239.74.163.2) and can.udp_port",
-}
-
-
-def open_bus(cfg: CanConfig) -> can.BusABC:
-    """Open the python-can bus named by the ``[can]`` config; vendor errors become DeviceNotFound."""
-    kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel}
-    if cfg.interface == "slcan":
-        kwargs.update(bitrate=cfg.bitrate, sleep_after_open=cfg.slcan_sleep_after_open_s)
-    elif cfg.interface == "udp_multicast":
-        kwargs.update(port=cfg.udp_port)
-    hint = _HINTS[cfg.interface].format(channel=cfg.channel, bitrate=cfg.bitrate)
-    try:
-        return can.Bus(**kwargs)
-    except can.CanInterfaceNotImplementedError as err:
-        raise DeviceNotFound("can", f"interface {cfg.interface!r} is not available here ({err}); {hint}") from err
-    except (can.CanError, OSError, ValueError) as err:
-        raise DeviceNotFound("can", f"cannot open {cfg.interface} bus {cfg.channel!r} ({err}); {hint}") from err
-
-
-class BusPort:
-    """One open bus, a reader thread and the asyncio queue it fills.
-
-    The reader hands each frame to the loop with ``call_soon_threadsafe``. A failing ``recv``
-    (serial cable pulled, socket closed) is queued as the exception and ends the reader, so the
-    owner sees it exactly once and can reopen. (python-can's Notifier is not used: on buses with
-    a file descriptor it reads inside the loop and its errors never reach the listeners.)
-    """
-
-    def __init__(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop) -> None:
-        self.bus = bus
-        self.queue: asyncio.Queue[can.Message | BaseException] = asyncio.Queue()
-        self._loop = loop
-        self._stopping = threading.Event()
-        self._thread = threading.Thread(target=self._read, name=f"can-reader {bus.channel_info}", daemon=True)
-        self._thread.start()
-
-    def _read(self) -> None:
-        while not self._stopping.is_set():
-            try:
-                msg = self.bus.recv(_READER_POLL_S)
-            except Exception as err:  # any backend error ends this reader; the owner reopens
-                if not self._stopping.is_set():
-                    self._put(err)
-                return
-            if msg is not None:
-                self._put(msg)
-
-    def _put(self, item: can.Message | BaseException) -> None:
-        with contextlib.suppress(RuntimeError):  # the loop closed under us: nobody is listening
-            self._loop.call_soon_threadsafe(self.queue.put_nowait, item)
-
-    def stop_reading(self) -> None:
-        self._stopping.set()
-        if self._thread is not threading.current_thread():
-            self._thread.join(timeout=1.0)
-
-    def close(self) -> None:
-        """Stop the reader (at most one poll period, 50 ms) and shut the bus down.
-
-        A consumer waiting on :attr:`queue` is woken with a ``ConnectionAbortedError``."""
-        self.stop_reading()
-        with contextlib.suppress(can.CanError, OSError):
-            self.bus.shutdown()
-        self.queue.put_nowait(ConnectionAbortedError("bus port closed"))
-
-
-async def open_bus_async(cfg: CanConfig) -> can.BusABC:
-    """:func:`open_bus` in a thread (a serial open can block); a bus opened after cancellation is closed."""
-    return await run_blocking(lambda: open_bus(cfg), "can-open", on_abandon=lambda bus: bus.shutdown())
-
-
-@dataclass(frozen=True, slots=True)
-class DriveStats:
-    frames_sent: int
-    sends_failed: int
-    frames_bad: int
-    frames_lost: int
-    frames_repeated: int  # received with the counter of the frame before: not fresh
-    tx_overruns: int
-    reopens: int
-    error_frames: dict[str, int]  # error-frame conditions seen, by kind (decode_error_frame names)
-    bus_offs: int
-    bus_off_recoveries: int
-    last_bus_off_s: float  # bus-off until the controller was heard again, last time (nan: never)
-
 
 _STREAMS = ("odometry", "speed", "status")
-_ERROR_LOG_INTERVAL_S = 10.0
 
 
 class CanDrive:
@@ -208,8 +95,7 @@ class CanDrive:
         self._bus_offs = 0
         self._bus_off_recoveries = 0
         self._last_bus_off_s = math.nan
-        self._error_counts: dict[str, int] = {}
-        self._error_logged: dict[str, tuple[float, int]] = {}  # kind -> (logged at, count then)
+        self._errors = ErrorFrameCounter()
         self._reader_dead = False
         self._next_reopen_s = math.inf
         self._reopen_backoff_s = self._cfg.reopen_initial_ms / 1000.0
@@ -305,7 +191,7 @@ class CanDrive:
         c = self._checks.values()
         return DriveStats(self._frames_sent, self._sends_failed, self._frames_bad,
                           sum(x.lost for x in c), sum(x.repeated for x in c), self._tx_overruns, self._reopens,
-                          dict(self._error_counts), self._bus_offs, self._bus_off_recoveries,
+                          dict(self._errors.counts), self._bus_offs, self._bus_off_recoveries,
                           self._last_bus_off_s)
 
     @property
@@ -315,17 +201,10 @@ class CanDrive:
 
     # --- internals -----------------------------------------------------------------------------
 
-    def _must_stop(self, faults: tuple[str, ...]) -> bool:
-        return any(
-            f in ("command_stale", "controller:fault_state") or f.endswith(("_stale", "_counter_stuck"))
-            or f.startswith("bus:") or f.removeprefix("controller:") in HARD_CONTROLLER_FAULTS
-            for f in faults
-        )
-
     def _log_transitions(self, faults: tuple[str, ...]) -> None:
         before, after = set(self._active_faults), set(faults)
         for name in sorted(after - before):
-            log.warning("drive fault: %s (wheels held)" if self._must_stop((name,)) else "drive fault: %s",
+            log.warning("drive fault: %s (wheels held)" if must_stop((name,)) else "drive fault: %s",
                         name)
         for name in sorted(before - after):
             log.info("drive fault cleared: %s", name)
@@ -339,19 +218,6 @@ class CanDrive:
     def _schedule_reopen(self, delay_s: float) -> None:
         self._reopen_backoff_s = self._cfg.reopen_initial_ms / 1000.0
         self._next_reopen_s = self._clock.now_s() + delay_s
-
-    def _count_error_frame(self, name: str, now: float) -> None:
-        """Count one error-frame condition; log its first one, then at most every 10 s with the count."""
-        count = self._error_counts.get(name, 0) + 1
-        self._error_counts[name] = count
-        logged = self._error_logged.get(name)
-        if logged is None:
-            log.warning("can bus: error frame %s", name)
-            self._error_logged[name] = (now, count)
-        elif now - logged[0] >= _ERROR_LOG_INTERVAL_S:
-            log.warning("can bus: error frame %s x%d in the last %.0f s (%d in all)", name, count - logged[1],
-                        now - logged[0], count)
-            self._error_logged[name] = (now, count)
 
     def _send_frame(self, arbitration_id: int, data: bytes) -> bool:
         if self._port is None:
@@ -389,7 +255,7 @@ class CanDrive:
                 self._reopen_backoff_s = min(2.0 * self._reopen_backoff_s, self._cfg.reopen_max_ms / 1000.0)
             faults = self.faults()
             self._log_transitions(faults)
-            if self._must_stop(faults) or self._command is None:
+            if must_stop(faults) or self._command is None:
                 self._send_command(0.0, 0.0, enable=False)
             else:
                 self._send_command(self._command.left_m_s, self._command.right_m_s, enable=True)
@@ -461,7 +327,7 @@ class CanDrive:
         now = self._clock.now_s()
         if msg.is_error_frame:
             for name in decode_error_frame(msg.arbitration_id, bytes(msg.data)):
-                self._count_error_frame(name, now)
+                self._errors.count(name, now)
                 if name == "bus_off":
                     self._enter_bus_off(now)
                 elif name in HOLDING_BUS_CONDITIONS:

@@ -1,29 +1,17 @@
-"""A motor-controller node for the drive bus, and an slcan (LAWICEL) USB-CAN adapter emulator.
+"""A motor-controller node for the drive bus, with the faults a real one shows.
 
 :class:`MotorControllerEmulator` sits on a python-can bus like the real controller: it takes
 ``DriveCommand`` frames (CRC and rolling counter checked; a repeated counter does not refresh its
-deadman), and sends ``WheelOdometry`` and ``WheelSpeed`` every 20 ms, ``ControllerStatus`` every
-100 ms and a CANopen heartbeat every 200 ms (the DBC cycle times). Command clamping and the
-deadman are the simulated drive's (:class:`marted.sim.drive_model.DriveModel`): without a fresh
-command for ``sim.drive.deadman_ms`` (250 ms) it brakes the wheels to a stop at
-``sim.drive.brake_decel_m_s2`` (state DEADMAN).
-
-Fidelity: the wheels are a speed loop under an acceleration limit per side (:class:`WheelModel`),
-with no load, slip or terrain (the whole-rover simulation owns those); motor current is a
-simple speed/acceleration proxy; bus voltage and temperature are constants unless a fault is
-injected. It does not model bus arbitration, bit timing or error counters. Fault injection: hard
-controller faults, silence, corrupted CRCs, a stuck sender (:meth:`~MotorControllerEmulator.stick`:
-the last odometry, speed and status frames repeated byte for byte, counter included, while commands
-are still obeyed), and bus-off (:meth:`~MotorControllerEmulator.bus_off`). For bus-off and
-:meth:`~MotorControllerEmulator.send_error_frame` the node also plays the host's CAN controller:
-it puts on the bus the SocketCAN error frames the host kernel would deliver, and a bus-off cuts
-the node off both ways until the restart (as ``restart-ms`` does), which is announced with a
-``restarted`` error frame. A dropped slcan connection is injected at the adapter.
-
-:class:`SlcanAdapter` is a TCP server speaking the slcan ASCII protocol (``S6``, ``O``, ``C``,
-``V``, ``N``, ``F``, ``t``/``T``/``r``/``R`` frames) that bridges to a python-can bus, so the
-real slcan backend (``socket://host:port``) can be tested end to end. ``marted can-emulator`` runs
-both standalone.
+deadman) and sends ``WheelOdometry`` and ``WheelSpeed`` every 20 ms, ``ControllerStatus`` every
+100 ms and a CANopen heartbeat every 200 ms (the DBC cycle times). Clamping and the 250 ms deadman
+are the simulated drive's (:class:`marted.sim.drive_model.DriveModel`). Fidelity: each side is a
+speed loop under an acceleration limit (:class:`WheelModel`), with no load or slip; motor current
+is a speed/acceleration proxy; no arbitration, bit timing or error counters. Faults: hard
+controller faults, silence, corrupted CRCs, a stuck sender repeating its frames byte for byte
+(:meth:`~MotorControllerEmulator.stick`), and bus-off, for which the node also plays the host's
+CAN controller: it puts the SocketCAN error frames the kernel would deliver on the bus and cuts
+itself off both ways until the restart (as ``restart-ms`` does). The slcan adapter is in
+:mod:`.slcan`; ``marted can-emulator`` runs both standalone.
 """
 
 from __future__ import annotations
@@ -40,6 +28,7 @@ from marted.clock import sleep_until
 from marted.config import RoverConfig, SimDriveConfig
 from marted.sim.drive_model import DriveModel
 
+from .bus import BusPort
 from .codec import (
     CONTROLLER_STATUS_ID,
     DRIVE_COMMAND_ID,
@@ -53,9 +42,8 @@ from .codec import (
     DriveCommandFrame,
     HeartbeatFrame,
     NmtState,
-    encode_error_frame,
 )
-from .driver import BusPort
+from .errorframes import encode_error_frame
 
 if TYPE_CHECKING:
     from marted.clock import Clock
@@ -351,183 +339,3 @@ class MotorControllerEmulator:
             if next_s < self._clock.now_s():
                 next_s = self._clock.now_s() + self._odometry_s
             await sleep_until(self._clock, next_s)
-
-
-# ---------------------------------------------------------------------------------------------
-# slcan adapter
-# ---------------------------------------------------------------------------------------------
-
-_SLCAN_OK = b"\r"
-_SLCAN_ERROR = b"\a"
-_SLCAN_BITRATES = {"S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000,
-                   "S5": 250_000, "S6": 500_000, "S7": 750_000, "S8": 1_000_000, "S9": 83_300}
-
-
-def parse_slcan_frame(line: str) -> can.Message:
-    """A ``t``/``T``/``r``/``R`` slcan line (without CR) as a message; ValueError if malformed."""
-    kind = line[:1]
-    id_len = {"t": 3, "r": 3, "T": 8, "R": 8}.get(kind)
-    if id_len is None:
-        raise ValueError(f"not an slcan frame: {line!r}")
-    head = line[1:1 + id_len + 1]
-    if len(head) != id_len + 1:
-        raise ValueError(f"slcan frame too short: {line!r}")
-    arbitration_id = int(head[:id_len], 16)
-    dlc = int(head[id_len])
-    if dlc > 8 or arbitration_id >= (1 << (11 if id_len == 3 else 29)):
-        raise ValueError(f"slcan frame out of range: {line!r}")
-    remote = kind in "rR"
-    payload = line[2 + id_len:]
-    if remote:
-        if payload:
-            raise ValueError(f"slcan remote frame with data: {line!r}")
-        data = b""
-    else:
-        if len(payload) != 2 * dlc:
-            raise ValueError(f"slcan frame: {dlc} bytes announced, {len(payload)} hex digits sent")
-        data = bytes.fromhex(payload)
-    return can.Message(arbitration_id=arbitration_id, is_extended_id=id_len == 8, is_remote_frame=remote,
-                       dlc=dlc, data=data)
-
-
-def format_slcan_frame(msg: can.Message) -> bytes:
-    if msg.is_extended_id:
-        head = f"{'R' if msg.is_remote_frame else 'T'}{msg.arbitration_id:08X}{msg.dlc:d}"
-    else:
-        head = f"{'r' if msg.is_remote_frame else 't'}{msg.arbitration_id:03X}{msg.dlc:d}"
-    body = "" if msg.is_remote_frame else bytes(msg.data).hex().upper()
-    return (head + body).encode("ascii") + _SLCAN_OK
-
-
-class _SlcanSession(asyncio.Protocol):
-    def __init__(self, adapter: SlcanAdapter) -> None:
-        self._adapter = adapter
-        self._buffer = bytearray()
-        self.transport: asyncio.Transport | None = None
-        self.is_open = False
-        self.bitrate = 0
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
-        self._adapter.sessions.add(self)
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._adapter.sessions.discard(self)
-
-    def data_received(self, data: bytes) -> None:
-        self._buffer.extend(data)
-        while True:
-            cut = self._buffer.find(b"\r")
-            if cut < 0:
-                if len(self._buffer) > 64:  # no slcan line is that long: resynchronise
-                    self._buffer.clear()
-                    self._reply(_SLCAN_ERROR)
-                return
-            line = self._buffer[:cut].decode("ascii", errors="replace").strip("\n")
-            del self._buffer[:cut + 1]
-            self._reply(self._handle(line))
-
-    def _reply(self, data: bytes) -> None:
-        if self.transport is not None and not self.transport.is_closing():
-            self.transport.write(data)
-
-    def _handle(self, line: str) -> bytes:
-        if not line:
-            return _SLCAN_OK
-        cmd = line[0]
-        if line in _SLCAN_BITRATES:
-            if self.is_open:
-                return _SLCAN_ERROR
-            self.bitrate = _SLCAN_BITRATES[line]
-            return _SLCAN_OK
-        if cmd in "OL" and len(line) == 1:
-            if self.bitrate == 0:
-                return _SLCAN_ERROR  # real adapters refuse to open without a bitrate
-            self.is_open = True
-            return _SLCAN_OK
-        if cmd == "C" and len(line) == 1:
-            self.is_open = False
-            return _SLCAN_OK
-        if cmd == "V":
-            return b"V1013" + _SLCAN_OK
-        if cmd == "N":
-            return b"NMRTD" + _SLCAN_OK
-        if cmd == "F":
-            return b"F00" + _SLCAN_OK
-        if cmd in "tTrR":
-            if not self.is_open:
-                return _SLCAN_ERROR
-            try:
-                msg = parse_slcan_frame(line)
-            except ValueError:
-                self._adapter.bad_lines += 1
-                return _SLCAN_ERROR
-            self._adapter.to_bus(msg)
-            return (b"Z" if msg.is_extended_id else b"z") + _SLCAN_OK
-        self._adapter.bad_lines += 1
-        return _SLCAN_ERROR
-
-
-class SlcanAdapter:
-    """A USB-CAN adapter in slcan mode, reached over TCP (``socket://host:port``)."""
-
-    def __init__(self, bus: can.BusABC, host: str = "127.0.0.1", port: int = 0) -> None:
-        self._bus = bus
-        self._host = host
-        self._port = port
-        self._server: asyncio.Server | None = None
-        self._bus_port: BusPort | None = None
-        self._pump: asyncio.Task[None] | None = None
-        self.sessions: set[_SlcanSession] = set()
-        self.bad_lines = 0
-
-    @property
-    def url(self) -> str:
-        assert self._server is not None
-        host, port = self._server.sockets[0].getsockname()[:2]
-        return f"socket://{host}:{port}"
-
-    async def start(self) -> None:
-        loop = asyncio.get_running_loop()
-        self._server = await loop.create_server(lambda: _SlcanSession(self), self._host, self._port)
-        self._bus_port = BusPort(self._bus, loop)
-        self._pump = asyncio.create_task(self._from_bus(), name="slcan-adapter")
-
-    async def stop(self) -> None:
-        if self._pump is not None:
-            self._pump.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._pump
-            self._pump = None
-        self.drop_connections()
-        if self._server is not None:
-            self._server.close()
-            await self._server.wait_closed()
-            self._server = None
-        if self._bus_port is not None:
-            self._bus_port.stop_reading()
-            self._bus_port = None
-
-    def drop_connections(self) -> None:
-        """Fault injection: the USB cable is pulled (every host connection is closed)."""
-        for session in list(self.sessions):
-            if session.transport is not None:
-                session.transport.abort()
-
-    def to_bus(self, msg: can.Message) -> None:
-        try:
-            self._bus.send(msg, timeout=0.01)
-        except (can.CanError, OSError) as err:
-            log.debug("slcan adapter: bus send failed: %s", err)
-
-    async def _from_bus(self) -> None:
-        assert self._bus_port is not None
-        while True:
-            item = await self._bus_port.queue.get()
-            if not isinstance(item, can.Message) or item.is_error_frame:
-                continue
-            line = format_slcan_frame(item)
-            for session in list(self.sessions):
-                if session.is_open:
-                    session._reply(line)

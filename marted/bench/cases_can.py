@@ -13,7 +13,7 @@ _DBC = Path(__file__).resolve().parents[2] / "configs" / "marted_drive.dbc"
 
 def _codec() -> Any:
     # marted.drivers is mapped onto drivers/ by the package layout, which mypy cannot follow.
-    from marted.drivers.can.codec import DriveCodec  # type: ignore[import-not-found, unused-ignore]
+    from marted.drivers.can.codec import DriveCodec
 
     return DriveCodec.from_file(_DBC)
 

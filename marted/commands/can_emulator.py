@@ -51,15 +51,12 @@ def run(args: argparse.Namespace) -> int:
 
     from marted.clock import LoopClock
     from marted.commands import check_range
+    from marted.drivers.can.bus import open_bus_async
 
     # marted.drivers is mapped onto drivers/ by the package layout, which mypy cannot follow.
-    from marted.drivers.can.codec import DriveCodec  # type: ignore[import-not-found, unused-ignore]
-    from marted.drivers.can.driver import open_bus_async  # type: ignore[import-not-found, unused-ignore]
-    from marted.drivers.can.emulator import (  # type: ignore[import-not-found, unused-ignore]
-        MotorControllerEmulator,
-        SlcanAdapter,
-        WheelModel,
-    )
+    from marted.drivers.can.codec import DriveCodec
+    from marted.drivers.can.emulator import MotorControllerEmulator, WheelModel  # type: ignore[import-not-found, unused-ignore]
+    from marted.drivers.can.slcan import SlcanAdapter  # type: ignore[import-not-found, unused-ignore]
     from marted.logsetup import configure
     from marted.sim.drive_model import DriveModel
 

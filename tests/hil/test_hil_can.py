@@ -17,8 +17,9 @@ import pytest
 
 from marted.clock import LoopClock
 from marted.config import Config
+from marted.drivers.can.bus import open_bus
 from marted.drivers.can.codec import WHEEL_SPEED_ID, DriveCodec, WheelSpeedFrame
-from marted.drivers.can.driver import CanDrive, open_bus
+from marted.drivers.can.driver import CanDrive
 from marted.hal import Drive
 from marted.messages import DriveCommand
 

@@ -24,9 +24,11 @@ import pytest
 
 from marted.clock import LoopClock
 from marted.config import Config
+from marted.drivers.can.bus import open_bus
 from marted.drivers.can.codec import DriveCodec
-from marted.drivers.can.driver import CanDrive, open_bus
-from marted.drivers.can.emulator import MotorControllerEmulator, SlcanAdapter, WheelModel
+from marted.drivers.can.driver import CanDrive
+from marted.drivers.can.emulator import MotorControllerEmulator, WheelModel
+from marted.drivers.can.slcan import SlcanAdapter
 from marted.errors import DeviceNotFound
 from marted.hal import Drive
 from marted.messages import DriveCommand

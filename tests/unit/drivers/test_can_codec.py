@@ -12,7 +12,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from marted.drivers.can.codec import (
-    ERROR_FRAME_CONDITIONS,
     CodecError,
     ControllerState,
     ControllerStatusFrame,
@@ -24,11 +23,10 @@ from marted.drivers.can.codec import (
     WheelOdometryFrame,
     WheelSpeedFrame,
     crc8_sae_j1850,
-    decode_error_frame,
-    encode_error_frame,
     frame_crc,
     wrap_delta,
 )
+from marted.drivers.can.errorframes import ERROR_FRAME_CONDITIONS, decode_error_frame, encode_error_frame
 from marted.errors import DeviceNotFound, ProtocolError
 
 DBC = Path(__file__).resolve().parents[3] / "configs" / "marted_drive.dbc"

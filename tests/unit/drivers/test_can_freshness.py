@@ -13,8 +13,9 @@ import pytest
 
 from marted.clock import ManualClock
 from marted.config import Config
-from marted.drivers.can.codec import ControllerState, DriveCodec, NmtState, encode_error_frame
+from marted.drivers.can.codec import ControllerState, DriveCodec, NmtState
 from marted.drivers.can.driver import CanDrive
+from marted.drivers.can.errorframes import encode_error_frame
 
 DBC = str(Path(__file__).resolve().parents[3] / "configs" / "marted_drive.dbc")
 CODEC = DriveCodec.from_file(DBC)
