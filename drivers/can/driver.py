@@ -47,7 +47,7 @@ from .codec import (
     wrap_delta,
 )
 from .errorframes import HOLDING_BUS_CONDITIONS, decode_error_frame
-from .health import DriveStats, ErrorFrameCounter, must_stop
+from .health import SILENT_WHEN_BUS_OFF, DriveStats, ErrorFrameCounter, must_stop
 
 if TYPE_CHECKING:
     from marted.clock import Clock
@@ -95,6 +95,13 @@ class CanDrive:
         self._bus_offs = 0
         self._bus_off_recoveries = 0
         self._last_bus_off_s = math.nan
+        # Buses that report no errors (slcan): silence while commanding stands for bus-off.
+        self._silence_reopens = self._cfg.interface in SILENT_WHEN_BUS_OFF
+        self._opened_at_s = -math.inf
+        self._silent_at_s: float | None = None
+        self._silences = 0
+        self._silence_recoveries = 0
+        self._last_silence_s = math.nan
         self._errors = ErrorFrameCounter()
         self._reader_dead = False
         self._next_reopen_s = math.inf
@@ -115,6 +122,7 @@ class CanDrive:
         loop = asyncio.get_running_loop()
         bus = await open_bus_async(self._cfg)
         self._port = BusPort(bus, loop)
+        self._opened_at_s = self._clock.now_s()
         self._reader_dead = False
         self._tasks = [
             asyncio.create_task(self._rx_loop(), name="can-drive-rx"),
@@ -180,6 +188,8 @@ class CanDrive:
                 names.add(f"bus:{name}")
         if self._bus_off_at_s is not None:
             names.add("bus:bus_off")
+        if self._silent_at_s is not None:
+            names.add("bus:silent")
         if self._reader_dead:
             names.add("bus:reader_failed")
         names.update(f"controller:{f}" for f in self._controller_faults)
@@ -192,7 +202,7 @@ class CanDrive:
         return DriveStats(self._frames_sent, self._sends_failed, self._frames_bad,
                           sum(x.lost for x in c), sum(x.repeated for x in c), self._tx_overruns, self._reopens,
                           dict(self._errors.counts), self._bus_offs, self._bus_off_recoveries,
-                          self._last_bus_off_s)
+                          self._last_bus_off_s, self._silences, self._silence_recoveries, self._last_silence_s)
 
     @property
     def last_sent(self) -> tuple[float, float, bool]:
@@ -248,7 +258,9 @@ class CanDrive:
         next_heartbeat_s = next_s
         while True:
             now = self._clock.now_s()
-            needs_reopen = self._reader_dead or self._port is None or self._bus_off_at_s is not None
+            self._check_silence(now)
+            needs_reopen = (self._reader_dead or self._port is None or self._bus_off_at_s is not None
+                            or self._silent_at_s is not None)
             if needs_reopen and now >= self._next_reopen_s:
                 await self._reopen()
                 self._next_reopen_s = self._clock.now_s() + self._reopen_backoff_s
@@ -283,6 +295,7 @@ class CanDrive:
             return
         self._port = BusPort(bus, asyncio.get_running_loop())
         self._reopens += 1
+        self._opened_at_s = self._clock.now_s()
         if self._reader_dead:
             self._reader_dead = False
             self._bus_fault("reopened")
@@ -313,6 +326,19 @@ class CanDrive:
         log.warning("can bus: bus-off, wheels held; reopening the bus with backoff until the controller is heard")
         self._schedule_reopen(self._cfg.reopen_initial_ms / 1000.0)
 
+    def _check_silence(self, now: float) -> None:
+        """Nothing from the controller for ``can.status_timeout_ms`` on a bus that reports no
+        errors: held as ``bus:silent`` and the bus reopened with backoff (on slcan the reopen,
+        ``C`` then ``O``, re-initialises the adapter's controller, which ends a bus-off)."""
+        if not self._silence_reopens or self._silent_at_s is not None or self._port is None:
+            return
+        if now - max(self._controller_heard_s, self._opened_at_s) > self._timeouts_s["status"]:
+            self._silent_at_s = now
+            self._silences += 1
+            log.warning("can bus: no frame from the controller for %.0f ms while commanding; wheels held, "
+                        "reopening the bus with backoff", self._timeouts_s["status"] * 1000.0)
+            self._schedule_reopen(0.0)
+
     def _heard(self, now: float) -> None:
         """A frame from the controller arrived: the bus carries traffic again."""
         self._controller_heard_s = now
@@ -321,6 +347,11 @@ class CanDrive:
             self._bus_off_at_s = None
             self._bus_off_recoveries += 1
             log.info("can bus: recovered from bus-off after %.3f s", self._last_bus_off_s)
+        if self._silent_at_s is not None:
+            self._last_silence_s = now - self._silent_at_s
+            self._silent_at_s = None
+            self._silence_recoveries += 1
+            log.info("can bus: the controller is heard again after %.3f s of silence", self._last_silence_s)
 
     def handle_frame(self, msg: can.Message) -> None:
         """Apply one received frame (public so a recorded log can be replayed through it)."""

@@ -18,6 +18,10 @@ HARD_CONTROLLER_FAULTS = frozenset(
      "encoder_right"}
 )
 ERROR_LOG_INTERVAL_S = 10.0
+# python-can's slcan backend parses only frame lines: an adapter's status (the ``F`` reply) and
+# its unsolicited state or error lines are dropped, and no error frame is ever made, so a bus-off
+# there shows only as silence.
+SILENT_WHEN_BUS_OFF = frozenset({"slcan"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,6 +37,9 @@ class DriveStats:
     bus_offs: int
     bus_off_recoveries: int
     last_bus_off_s: float  # bus-off until the controller was heard again, last time (nan: never)
+    silences: int  # a bus without error reports (slcan) silent while commanding
+    silence_recoveries: int
+    last_silence_s: float  # silence until the controller was heard again, last time (nan: never)
 
 
 def must_stop(faults: tuple[str, ...]) -> bool:

@@ -25,6 +25,8 @@ log = logging.getLogger(__name__)
 
 _SLCAN_OK = b"\r"
 _SLCAN_ERROR = b"\a"
+_FLAG_ERROR_PASSIVE = 0x20  # F status flags (LAWICEL CAN232/CANUSB): EPI
+_FLAG_BUS_ERROR = 0x80  # BEI
 _SLCAN_BITRATES = {"S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000,
                    "S5": 250_000, "S6": 500_000, "S7": 750_000, "S8": 1_000_000, "S9": 83_300}
 
@@ -111,6 +113,7 @@ class _SlcanSession(asyncio.Protocol):
             if self.bitrate == 0:
                 return _SLCAN_ERROR  # real adapters refuse to open without a bitrate
             self.is_open = True
+            self._adapter.reinitialise()  # leaving reset mode: a bus-off ends
             return _SLCAN_OK
         if cmd == "C" and len(line) == 1:
             self.is_open = False
@@ -120,7 +123,7 @@ class _SlcanSession(asyncio.Protocol):
         if cmd == "N":
             return b"NMRTD" + _SLCAN_OK
         if cmd == "F":
-            return b"F00" + _SLCAN_OK
+            return f"F{self._adapter.status_flags:02X}".encode("ascii") + _SLCAN_OK
         if cmd in "tTrR":
             if not self.is_open:
                 return _SLCAN_ERROR
@@ -129,6 +132,8 @@ class _SlcanSession(asyncio.Protocol):
             except ValueError:
                 self._adapter.bad_lines += 1
                 return _SLCAN_ERROR
+            if self._adapter.is_bus_off:
+                return _SLCAN_ERROR  # the controller is off the bus: the frame cannot be queued
             self._adapter.to_bus(msg)
             return (b"Z" if msg.is_extended_id else b"z") + _SLCAN_OK
         self._adapter.bad_lines += 1
@@ -147,6 +152,25 @@ class SlcanAdapter:
         self._pump: asyncio.Task[None] | None = None
         self.sessions: set[_SlcanSession] = set()
         self.bad_lines = 0
+        self.is_bus_off = False
+        self.bus_offs = 0
+        self.reinitialisations = 0  # opens that ended a bus-off
+
+    @property
+    def status_flags(self) -> int:
+        """The ``F`` reply: bit 5 error passive (EPI) and bit 7 bus error (BEI) while bus-off."""
+        return _FLAG_ERROR_PASSIVE | _FLAG_BUS_ERROR if self.is_bus_off else 0
+
+    def bus_off(self) -> None:
+        """Fault injection: the adapter's controller goes bus-off; no frame passes either way
+        until a host closes and reopens the channel (``C``, ``O``)."""
+        self.is_bus_off = True
+        self.bus_offs += 1
+
+    def reinitialise(self) -> None:
+        if self.is_bus_off:
+            self.is_bus_off = False
+            self.reinitialisations += 1
 
     @property
     def url(self) -> str:
@@ -191,7 +215,7 @@ class SlcanAdapter:
         assert self._bus_port is not None
         while True:
             item = await self._bus_port.queue.get()
-            if not isinstance(item, can.Message) or item.is_error_frame:
+            if not isinstance(item, can.Message) or item.is_error_frame or self.is_bus_off:
                 continue
             line = format_slcan_frame(item)
             for session in list(self.sessions):

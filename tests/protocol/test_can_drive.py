@@ -424,6 +424,46 @@ async def test_slcan_over_tcp_through_the_adapter_emulator_and_reconnect() -> No
         adapter_bus.shutdown()
 
 
+async def test_slcan_bus_off_is_seen_as_silence_the_wheels_stop_and_a_reopen_recovers() -> None:
+    """python-can's slcan backend drops the adapter's status lines, so a bus-off there can only be
+    seen as silence: the drive holds within 0.5 s, reopens (C, O re-initialise the adapter's
+    controller) and resumes."""
+    config = make_config()
+    clock = LoopClock(asyncio.get_running_loop())
+    emu_bus, adapter_bus = open_bus(config.can), open_bus(config.can)
+    emulator = MotorControllerEmulator(emu_bus, DriveCodec.from_file(DBC), clock)
+    adapter = SlcanAdapter(adapter_bus)
+    await adapter.start()
+    await emulator.start()
+    slcan_config = config.with_updates(can={"interface": "slcan", "channel": adapter.url, "reopen_initial_ms": 50.0})
+    b = Bench(slcan_config, clock, CanDrive(slcan_config, clock), emulator, adapter_bus)
+    try:
+        await b.drive.start()
+        await drive_for(b, 0.25, 0.25, 1.0)
+        assert b.drive.odometry().faults == () and b.drive.last_sent == (0.25, 0.25, True)
+        adapter.bus_off()
+        off_s = clock.now_s()
+        await drive_until(b, 0.25, 0.25, lambda: b.drive.last_sent[2] is False, timeout_s=1.0)
+        assert clock.now_s() - off_s <= 0.5  # odometry stale: the wheels are stopped
+        await drive_until(b, 0.25, 0.25, lambda: b.drive.stats().silence_recoveries >= 1, timeout_s=5.0)
+        outage_s = clock.now_s() - off_s
+        assert outage_s <= 1.5, outage_s  # 0.5 s to call it silence, then one reopen
+        assert emulator.deadman_trips >= 1  # cut off from the host too, the controller braked by itself
+        stats = b.drive.stats()
+        assert stats.silences == 1 and adapter.reinitialisations == 1 and stats.reopens >= 1
+        assert 0.0 < stats.last_silence_s < outage_s - 0.5, stats
+        await drive_until(b, 0.25, 0.25, lambda: b.drive.last_sent == (0.25, 0.25, True), timeout_s=3.0)
+        # The controller's status reports its deadman trip until the next fresh command is taken.
+        await drive_until(b, 0.25, 0.25, lambda: b.drive.odometry().faults == (), timeout_s=1.0)
+        assert adapter.bad_lines == 0
+    finally:
+        await b.drive.stop()
+        await emulator.stop()
+        await adapter.stop()
+        emu_bus.shutdown()
+        adapter_bus.shutdown()
+
+
 async def test_emulator_cli_injects_a_stuck_sender_the_driver_faults_on() -> None:
     """``marted can-emulator --slcan-port 0 --stuck-at-s 1.5 --stuck-for-s 1`` in another process."""
     proc = await asyncio.create_subprocess_exec(
