@@ -47,7 +47,7 @@ from .codec import (
     wrap_delta,
 )
 from .errorframes import HOLDING_BUS_CONDITIONS, decode_error_frame
-from .health import SILENT_WHEN_BUS_OFF, DriveStats, ErrorFrameCounter, must_stop
+from .health import SILENT_WHEN_BUS_OFF, DriveStats, ErrorFrameCounter, log_transitions, must_stop
 
 if TYPE_CHECKING:
     from marted.clock import Clock
@@ -75,10 +75,7 @@ class CanDrive:
         self._counter = 0
         # Odometry unwrap: last wire values and the continuous totals built from them.
         self._wire_travel: tuple[float, float] | None = None
-        self._left_m = 0.0
-        self._right_m = 0.0
-        self._left_m_s = 0.0
-        self._right_m_s = 0.0
+        self._left_m = self._right_m = self._left_m_s = self._right_m_s = 0.0
         self._checks = {name: CounterCheck() for name in _STREAMS}
         # Per stream: the last frame whose counter advanced, and the last one that repeated.
         self._fresh_at_s = dict.fromkeys(_STREAMS, -math.inf)
@@ -92,26 +89,20 @@ class CanDrive:
         self._controller_nmt: NmtState | None = None
         self._bus_faults: dict[str, float] = {}
         self._bus_off_at_s: float | None = None
-        self._bus_offs = 0
-        self._bus_off_recoveries = 0
+        self._bus_offs = self._bus_off_recoveries = 0
         self._last_bus_off_s = math.nan
         # Buses that report no errors (slcan): silence while commanding stands for bus-off.
         self._silence_reopens = self._cfg.interface in SILENT_WHEN_BUS_OFF
         self._opened_at_s = -math.inf
         self._silent_at_s: float | None = None
-        self._silences = 0
-        self._silence_recoveries = 0
+        self._silences = self._silence_recoveries = 0
         self._last_silence_s = math.nan
         self._errors = ErrorFrameCounter()
         self._reader_dead = False
         self._next_reopen_s = math.inf
         self._reopen_backoff_s = self._cfg.reopen_initial_ms / 1000.0
         self._active_faults: tuple[str, ...] = ()
-        self._frames_sent = 0
-        self._sends_failed = 0
-        self._frames_bad = 0
-        self._tx_overruns = 0
-        self._reopens = 0
+        self._frames_sent = self._sends_failed = self._frames_bad = self._tx_overruns = self._reopens = 0
         self._last_sent: tuple[float, float, bool] = (0.0, 0.0, False)
 
     # --- the Drive protocol -----------------------------------------------------------------
@@ -212,12 +203,7 @@ class CanDrive:
     # --- internals -----------------------------------------------------------------------------
 
     def _log_transitions(self, faults: tuple[str, ...]) -> None:
-        before, after = set(self._active_faults), set(faults)
-        for name in sorted(after - before):
-            log.warning("drive fault: %s (wheels held)" if must_stop((name,)) else "drive fault: %s",
-                        name)
-        for name in sorted(before - after):
-            log.info("drive fault cleared: %s", name)
+        log_transitions(self._active_faults, faults)
         self._active_faults = faults
 
     def _bus_fault(self, name: str, detail: str = "") -> None:

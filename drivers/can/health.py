@@ -51,6 +51,14 @@ def must_stop(faults: tuple[str, ...]) -> bool:
     )
 
 
+def log_transitions(before: tuple[str, ...], after: tuple[str, ...]) -> None:
+    """Log each fault that starts (saying whether it holds the wheels) and each that ends."""
+    for name in sorted(set(after) - set(before)):
+        log.warning("drive fault: %s (wheels held)" if must_stop((name,)) else "drive fault: %s", name)
+    for name in sorted(set(before) - set(after)):
+        log.info("drive fault cleared: %s", name)
+
+
 class ErrorFrameCounter:
     """Error-frame conditions seen, by kind; the first of a kind is logged, then a count every 10 s."""
 

@@ -6,11 +6,10 @@ loop side stamps the sample and puts it on an unbounded queue, so no sample is e
 backlog beyond ``imu.backlog_warn_samples`` is counted and logged: the reader is too slow).
 
 Sample times come from the device timestamp (ms since the channel opened), mapped onto the
-shared clock by :class:`DeviceClock`. ``openWaitForAttachment`` and ``zeroGyro`` block and run in
-a thread. A detach during a run is queued behind the samples already received: ``read()`` hands
-those out, then raises :class:`DeviceDetached` until the device attaches again.
-
-The channel is configured in the attach handler (Phidget22 resets settings on every attach). A
+shared clock by :class:`DeviceClock`. ``openWaitForAttachment`` and ``zeroGyro`` block and run
+in a thread. A detach during a run is queued behind the samples already received: ``read()``
+hands those out, then raises :class:`DeviceDetached` until the device attaches again. The
+channel is configured in the attach handler (Phidget22 resets settings on every attach). A
 failure there fails ``start()`` with the library's reason (the device would otherwise stream at
 its 256 ms default); during a run it counts as a detach. Samples the library drops
 (``EEPHIDGET_OVERRUN`` error events) are counted in :meth:`PhidgetImu.stats`.

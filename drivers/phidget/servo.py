@@ -6,13 +6,11 @@ channel is configured again (Phidget22 resets settings on attach): pulse limits,
 (the servo's own rate), acceleration, the last target, engaged. Targets are clamped to the
 configured travel and sent without blocking (``setTargetPosition_async``); updates smaller than
 the servo deadband are not sent. The servos report no position, so :meth:`state` runs a slew
-model: each axis moves toward its target at the velocity limit actually applied.
-
-Servo position on the library scale (deg, 0-180 by default) = ``centre_deg + sign * angle``.
-
-A failure while configuring a channel in its attach handler fails ``start()`` with the library's
-reason (the servo would stay limp while the slew model says it moves); during a run it leaves
-the axis detached, so ``set_target`` raises :class:`DeviceDetached`.
+model: each axis moves toward its target at the velocity limit actually applied. Servo position
+on the library scale (deg, 0-180 by default) = ``centre_deg + sign * angle``. A failure while
+configuring a channel in its attach handler fails ``start()`` with the library's reason (the
+servo would stay limp while the slew model says it moves); during a run it leaves the axis
+detached, so ``set_target`` raises :class:`DeviceDetached`.
 """
 
 from __future__ import annotations
