@@ -41,24 +41,13 @@ KNOWN_CYCLES: list[frozenset[str]] = [
 ]
 # Modules over MAX_MODULE_LINES: path -> its length when allowlisted.
 KNOWN_LONG_MODULES: dict[str, int] = {
-    "drivers/can/codec.py": 412,
-    "drivers/can/driver.py": 517,
-    "drivers/can/emulator.py": 533,
-    "drivers/hokuyo/client.py": 619,
-    "drivers/hokuyo/codec.py": 720,
-    "drivers/hokuyo/emulator.py": 947,
+    "drivers/hokuyo/client.py": 401,
     "marted/campaign.py": 519,
     "marted/io/recorder.py": 447,
     "marted/sim/world.py": 406,
 }
 # Module docstrings over MAX_DOCSTRING_LINES: path -> their length when allowlisted.
 KNOWN_LONG_DOCSTRINGS: dict[str, int] = {
-    "drivers/can/driver.py": 25,
-    "drivers/can/emulator.py": 26,
-    "drivers/hokuyo/client.py": 17,
-    "drivers/hokuyo/codec.py": 16,
-    "drivers/hokuyo/emulator.py": 32,
-    "drivers/phidget/imu.py": 16,
     "marted/localization/tracker.py": 17,
     "marted/operator/protocol.py": 16,
     "marted/sim/raycast.py": 20,
