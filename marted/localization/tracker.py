@@ -6,15 +6,13 @@ and the offset of the AHRS heading against the arena, ``s = (x_m, y_m, yaw_rad, 
 
 * **predict** from the wheel travel of both sides (skid steer: the wheel turn rate is poor, so
   it carries a large variance), a midpoint arc model;
-* **AHRS yaw** measures ``yaw + ahrs_offset`` (its drift against the arena is a random walk that
-  the fixes make observable);
+* **AHRS yaw** measures ``yaw + ahrs_offset`` (a random walk the fixes make observable);
 * **LIDAR fix** measures the body pose (the fix's sensor pose moved back by the mount lever
   arm). A fix whose Mahalanobis distance exceeds the gate is flagged and not applied; when
   several rejected fixes in a row agree with each other the filter re-initializes from the
   latest one (the rover was moved, or dead reckoning failed).
 
-The step functions are pure (state and input in, state out); :class:`PoseTracker` only keeps
-the latest state and odometry for the daemon's tasks.
+The step functions are pure; :class:`PoseTracker` only keeps the latest state and odometry.
 """
 
 from __future__ import annotations

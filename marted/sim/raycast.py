@@ -1,23 +1,14 @@
 """3D ray casting against a :class:`~marted.sim.world.World`: boxes analytically, the floor exactly.
 
 Boxes (walls, bin, pillars) use the slab test. The floor is the bilinear surface over the
-heightmap nodes; a ray is intersected with it exactly, cell by cell (along a ray the bilinear
-patch is a quadratic in the ray parameter), but only where it can possibly touch the floor:
-
-1. the ray is clipped to the arena rectangle and to the slab between the lowest and highest
-   node of the whole floor (a level beam at 0.35 m never enters it: walls only);
-2. it walks the coarse tiles (``TILE_CELLS`` x ``TILE_CELLS`` cells, each with its node min and
-   max: a bilinear patch never leaves the range of its corners) and skips every tile it passes
-   above;
-3. inside a candidate tile it walks only the part where its height lies within the tile's
-   range, cell by cell (Amanatides-Woo grid traversal), solving the quadratic per cell.
-
-Outside the arena the floor is the plane z = 0. Rays return their distance along the (unit)
-direction, or ``inf`` for no hit within ``max_t``.
-
-Fidelity: rays are infinitely thin lines (no beam divergence, no partial hits on edges, no
-mixed pixels); only the first surface along a ray counts. :meth:`Scene.normals` gives the
-surface normal at a hit, for the intensity model's incidence angle.
+heightmap nodes, intersected exactly cell by cell (along a ray a bilinear patch is a quadratic
+in the ray parameter), but only where the ray can touch it: clipped to the arena and to the slab
+between the floor's lowest and highest node, then over the coarse tiles (``TILE_CELLS`` square,
+each with its node range) it does not pass above, cell by cell (Amanatides-Woo traversal).
+Outside the arena the floor is z = 0. Rays return their distance along the unit direction, or
+``inf`` for no hit within ``max_t``; :meth:`Scene.normals` gives the surface normal at a hit.
+Fidelity: infinitely thin rays (no divergence, partial hits or mixed pixels); the first surface
+along a ray counts.
 """
 
 from __future__ import annotations

@@ -48,9 +48,7 @@ KNOWN_LONG_MODULES: dict[str, int] = {
 }
 # Module docstrings over MAX_DOCSTRING_LINES: path -> their length when allowlisted.
 KNOWN_LONG_DOCSTRINGS: dict[str, int] = {
-    "marted/localization/tracker.py": 17,
     "marted/operator/protocol.py": 16,
-    "marted/sim/raycast.py": 20,
 }
 
 
