@@ -1,8 +1,9 @@
 """Where a campaign's missions run: local worker processes, this process, or Ray tasks.
 
 Each engine calls ``on_result`` once per mission. A worker that dies (killed, out of memory, a
-lost node) has its mission retried up to ``max_attempts``; a mission over ``timeout_s`` of wall
-time has its worker stopped and is recorded as a timeout, and its slot goes to the next mission.
+lost node) has its mission retried up to ``max_attempts``; a mission over its wall-time limit
+(its own ``MissionSpec.timeout_s``, else the engine's ``timeout_s``) has its worker stopped and
+is recorded as a timeout, and its slot goes to the next mission.
 Ray is imported only when asked for, so the local engine needs nothing beyond marted.
 """
 
@@ -22,6 +23,11 @@ RAY_INSTALL_HINT = "Ray is not installed: pip install 'marted[ray]' (or bash too
 
 class EngineUnavailable(Exception):
     """The chosen engine cannot run here (Ray not installed, cluster unreachable)."""
+
+
+def _limit_s(spec: MissionSpec, default_s: float | None) -> float | None:
+    """The mission's wall-time limit: its own, else the engine's (None: no limit)."""
+    return spec.timeout_s if spec.timeout_s is not None else default_s
 
 
 def _timeout_reason(timeout_s: float) -> str:
@@ -134,16 +140,15 @@ class LocalEngine:
             return None
 
     def _expire(self, by_key: dict[str, MissionSpec], attempts: dict[str, int], on_result: OnResult) -> None:
-        """Stop the workers of missions over ``timeout_s`` and start fresh ones in their place."""
-        if self.timeout_s is None:
-            return
+        """Stop the workers of missions over their time and start fresh ones in their place."""
         now = time.monotonic()
         for pid, (key, started) in list(self._busy.items()):
-            if now - started > self.timeout_s:
+            limit_s = _limit_s(by_key[key], self.timeout_s)
+            if limit_s is not None and now - started > limit_s:
                 del self._busy[pid]
                 self._drop(pid, kill=True)
                 self._spawn()
-                on_result(MissionResult(key, "timeout", None, _timeout_reason(self.timeout_s), attempts[key],
+                on_result(MissionResult(key, "timeout", None, _timeout_reason(limit_s), attempts[key],
                                         by_key[key].params))
 
     def _drop(self, pid: int, kill: bool = False, stop: bool = False) -> None:
@@ -168,6 +173,8 @@ class InProcessEngine:
 
     def run(self, specs: list[MissionSpec], on_result: OnResult, note: Callable[[str], None]) -> None:
         del note
+        if any(s.timeout_s is not None for s in specs):
+            raise EngineUnavailable("a mission with a time limit needs worker processes (LocalEngine)")
         for spec in specs:
             on_result(MissionResult.from_worker(spec, run_one(*spec.job(self.log_level)), 1))
 
@@ -238,14 +245,13 @@ class RayEngine:
                     on_result(MissionResult(spec.key, "lost", None, reason, self.max_attempts, spec.params))
                     continue
                 on_result(MissionResult.from_worker(spec, out, 1))
-            if self.timeout_s is not None:
-                now = time.monotonic()
-                for ref, (spec, started) in list(inflight.items()):
-                    if now - started > self.timeout_s:
-                        del inflight[ref]
-                        ray.cancel(ref, force=True)
-                        on_result(MissionResult(spec.key, "timeout", None, _timeout_reason(self.timeout_s), 1,
-                                                spec.params))
+            now = time.monotonic()
+            for ref, (spec, started) in list(inflight.items()):
+                limit_s = _limit_s(spec, self.timeout_s)
+                if limit_s is not None and now - started > limit_s:
+                    del inflight[ref]
+                    ray.cancel(ref, force=True)
+                    on_result(MissionResult(spec.key, "timeout", None, _timeout_reason(limit_s), 1, spec.params))
 
 
 def make_engine(name: str, jobs: int, address: str | None = None, timeout_s: float | None = None,

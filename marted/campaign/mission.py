@@ -31,6 +31,9 @@ class MissionSpec:
     params: dict[str, Any] = field(default_factory=dict)
     through_emulators: bool = False
     realtime: bool = False
+    # This mission's own wall-time limit, instead of the engine's (a mission on the wall clock
+    # needs more than one in virtual time); not part of what the mission is.
+    timeout_s: float | None = None
 
     def fingerprint(self) -> str:
         """What the mission is: its whole config and how it runs (resume reruns a changed one)."""

@@ -12,7 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from marted.campaign import LocalEngine, MissionResult, MissionSpec, RayEngine, deterministic, run_campaign
+from marted.campaign import (
+    LocalEngine,
+    MissionResult,
+    MissionSpec,
+    RayEngine,
+    deterministic,
+    run_campaign,
+    summarize,
+)
 from marted.config import load
 
 # Short missions: the time budget (a hard limit) runs out in the first cycle, after the first
@@ -96,6 +104,50 @@ def test_a_mission_over_its_time_is_recorded_as_a_timeout(tmp_path: Path) -> Non
     assert [(r.key, r.status, r.error) for r in results] == [("seed0000", "timeout",
                                                                "timeout: over 1 s of wall time")]
     assert json.loads((tmp_path / "seed0000" / "result.json").read_text())["status"] == "timeout"
+
+
+# The stuck mission runs on the wall clock (realtime) for far longer than its own time limit;
+# the others have none: a fresh worker compiling its kernels on a loaded machine takes its time.
+STUCK_TIMEOUT_S = 15.0
+STUCK_DURATION_S = 600.0
+SHORT_DURATION_S = 5.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("engine_name", ["local", "ray"])
+def test_a_mission_over_its_time_is_stopped_and_the_campaign_goes_on(engine_name: str, tmp_path: Path) -> None:
+    base = load("configs/sim.toml")
+    stuck = MissionSpec("seed0000", base.with_updates(mission={"duration_s": STUCK_DURATION_S}),
+                        tmp_path / "seed0000", realtime=True, timeout_s=STUCK_TIMEOUT_S)
+    short = base.with_updates(mission={"duration_s": SHORT_DURATION_S})
+    # One slot: the missions after the stuck one run only once its timeout has freed it.
+    specs = [stuck, *(MissionSpec(f"seed{s:04d}", short.with_updates(sim={"seed": s}), tmp_path / f"seed{s:04d}")
+                      for s in (1, 2))]
+    t0 = time.monotonic()
+    if engine_name == "ray":
+        ray = pytest.importorskip("ray")
+        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+        try:
+            results = run_campaign(specs, RayEngine(), tmp_path)
+            assert not _ray_task_pids(), "the timed-out mission's Ray worker is still running it"
+        finally:
+            ray.shutdown()
+    else:
+        engine = LocalEngine(1)
+        results = run_campaign(specs, engine, tmp_path)
+        assert engine.worker_pids() == []
+    wall_s = time.monotonic() - t0
+    reason = f"timeout: over {STUCK_TIMEOUT_S:g} s of wall time"
+    assert [(r.key, r.status, r.error) for r in results] == [("seed0000", "timeout", reason),
+                                                             ("seed0001", "done", ""), ("seed0002", "done", "")]
+    assert wall_s < STUCK_DURATION_S  # stopped at its timeout, not run to its end
+    kept = json.loads((tmp_path / "seed0000" / "result.json").read_text())
+    assert (kept["status"], kept["error"], kept["summary"]) == ("timeout", reason, None)
+    assert not (tmp_path / "seed0000" / "summary.json").exists()
+    assert summarize(results)["errors"] == [{"key": "seed0000", "status": "timeout", "error": reason}]
+    assert f"mission seed0000 timeout: {reason}" in (tmp_path / "campaign.log").read_text()
+    for r in results[1:]:
+        assert r.summary is not None and r.summary["seed"] == int(r.key[4:])
 
 
 def _ray_task_pids() -> list[int]:
