@@ -9,6 +9,7 @@ watching sees.
 
 from marted.campaign.engines import (
     ENGINES,
+    MAX_TIMEOUT_S,
     RAY_INSTALL_HINT,
     EngineUnavailable,
     InProcessEngine,
@@ -30,7 +31,7 @@ from marted.campaign.runner import (
 )
 
 __all__ = [
-    "ENGINES", "NONDETERMINISTIC_FIELDS", "RAY_INSTALL_HINT", "RESULT_FILE", "STATUSES", "Engine",
+    "ENGINES", "MAX_TIMEOUT_S", "NONDETERMINISTIC_FIELDS", "RAY_INSTALL_HINT", "RESULT_FILE", "STATUSES", "Engine",
     "EngineUnavailable", "InProcessEngine", "LocalEngine", "MissionResult", "MissionSpec", "OnResult", "Progress",
     "RayEngine", "deterministic", "import_ray", "load_done", "make_engine", "run_campaign", "run_one", "summarize",
 ]

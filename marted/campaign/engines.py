@@ -18,6 +18,7 @@ from marted.campaign.mission import MissionResult, MissionSpec, run_one
 from marted.campaign.runner import OnResult
 
 ENGINES = ("local", "ray")
+MAX_TIMEOUT_S = 604_800.0  # the longest --timeout-s taken (a week): more is a typo, not a limit
 RAY_INSTALL_HINT = "Ray is not installed: pip install 'marted[ray]' (or bash tools/setup.sh for a developer venv)"
 
 

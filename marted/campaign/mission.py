@@ -17,6 +17,9 @@ from typing import Any
 from marted.config import Config
 
 RESULT_FILE = "result.json"
+# Virtual time standing still this long in wall time fails the mission (as ``marted sim`` does),
+# so a hung mission is recorded with its reason even without a --timeout-s.
+STALL_WALL_S = 60.0
 # What a mission can end as: "done", "failed" (it raised), "timeout", "lost" (its worker died).
 STATUSES = ("done", "failed", "timeout", "lost")
 
@@ -88,7 +91,8 @@ def run_one(config: Config, run_dir: str, log_level: str = "warning", through_em
     try:
         # The CAN driver's reader thread needs a moment of real time to hand frames over.
         outcome = clock.run(run_mission(config, through_emulators=through_emulators), virtual=not realtime,
-                            real_io_grace_s=0.0005 if through_emulators else 0.0)
+                            real_io_grace_s=0.0005 if through_emulators else 0.0,
+                            stall_wall_s=None if realtime else STALL_WALL_S)
         write_outputs(outcome, Path(run_dir))
         summary: dict[str, Any] = json.loads(json.dumps(outcome.summary))
         return {"status": "done", "summary": summary, "error": "",

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from marted.campaign import MAX_TIMEOUT_S
 from marted.commands import (
     MAX_SEED,
     add_config_argument,
@@ -86,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     check_range(args.runs, "--runs", 1, 100_000)
     check_range(args.jobs, "--jobs", 1, 256)
     check_range(args.duration_s, "--duration-s", 0.001, 86_400.0)
+    check_range(args.timeout_s, "--timeout-s", 0.001, MAX_TIMEOUT_S)
     base = config_from_args(args)
     if args.seed is None:
         check_range(base.sim.seed, "sim.seed of the config", 0, MAX_SEED)

@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from marted.commands import add_config_argument, add_engine_arguments, run_on_engine
+from marted.campaign import MAX_TIMEOUT_S
+from marted.commands import add_config_argument, add_engine_arguments, check_range, run_on_engine
 
 NAME = "study"
 HELP = "parameter study: missions for every combination of --grid values and --seeds, with a report"
@@ -51,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         base = load(args.config or file["config"] or "configs/sim.toml")
         if args.jobs < 1:
             raise StudyError(f"--jobs must be >= 1 (got {args.jobs})")
+        check_range(args.timeout_s, "--timeout-s", 0.001, MAX_TIMEOUT_S)
         grid = [parse_assignment(g, base, "--grid", many=True) for g in [*file["grid"], *args.grid]]
         if not grid:
             raise StudyError("nothing to vary: give --grid KEY=V1,V2,... or a --study file with a [grid]")

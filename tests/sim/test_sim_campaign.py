@@ -36,3 +36,15 @@ def test_campaign_side_by_side_equals_one_by_one(tmp_path: Path, capsys: pytest.
 def test_campaign_rejects_zero_jobs(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["sim", "--config", "configs/sim.toml", "--runs", "2", "--jobs", "0"]) == 2
     assert capsys.readouterr().err == "marted sim: --jobs must be within 1..256 (got 0)\n"
+
+
+@pytest.mark.parametrize("command", ["sim", "study"])
+@pytest.mark.parametrize("timeout", ["0", "-1", "nan"])
+def test_campaign_rejects_a_timeout_that_is_not_a_positive_time(command: str, timeout: str, tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    what = ["--runs", "2"] if command == "sim" else ["--grid", "planning.turn_penalty_m=1,2"]
+    out = tmp_path / "out"
+    assert cli_main([command, "--config", "configs/sim.toml", *what, "--timeout-s", timeout, "--out", str(out)]) == 2
+    shown = {"0": "0.0", "-1": "-1.0", "nan": "nan"}[timeout]
+    assert capsys.readouterr().err == f"marted {command}: --timeout-s must be within 0.001..604800 (got {shown})\n"
+    assert not out.exists()  # refused before any mission ran
