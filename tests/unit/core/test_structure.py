@@ -31,10 +31,12 @@ FILE_FUNCTIONS = {("os", "open"), ("io", "open"), ("gzip", "open"), ("np", "load
 MAX_MODULE_LINES = 400
 MAX_DOCSTRING_LINES = 15
 
-# (module, what it imports or calls) found in the algorithm packages and the drivers.
+# (module, what it imports or calls) found in the algorithm packages and the drivers. The
+# emulators' device models stream the simulated arena and rover: by design, the only driver
+# modules that see the simulator (the real drivers never do).
 KNOWN_IMPURE: set[tuple[str, str]] = {
     ("drivers.can.emulator", "marted.sim"),
-    ("drivers.hokuyo.emulator", "marted.sim"),
+    ("drivers.hokuyo.scan_source", "marted.sim"),
 }
 # Import cycles (strongly connected modules); a cycle may shrink to a part of one of these.
 KNOWN_CYCLES: list[frozenset[str]] = [
@@ -42,7 +44,6 @@ KNOWN_CYCLES: list[frozenset[str]] = [
 # Modules over MAX_MODULE_LINES: path -> its length when allowlisted.
 KNOWN_LONG_MODULES: dict[str, int] = {
     "drivers/hokuyo/client.py": 401,
-    "marted/campaign.py": 519,
     "marted/io/recorder.py": 447,
     "marted/sim/world.py": 406,
 }
