@@ -11,9 +11,8 @@ Every frame is one UDP datagram (big-endian)::
   ms u32 | state u8 | flags u8 | x, y mm i16 | yaw cdeg i16 | progress per mille u16 | loads u8``.
 * Counters start at 1 in each session and only increase, per sender; sessions live in memory
   only (a restarted rover knows no captured frame); no clock is compared.
-* ``tag`` is HMAC-SHA256 over everything before it truncated to 128 bits (RFC 2104 section 5);
-  the kind byte is covered, so no frame can be replayed as another kind. Anything that does
-  not parse and authenticate raises :class:`FrameRejected` with a ``reason``.
+* ``tag``: HMAC-SHA256 of all before it, truncated to 128 bits (RFC 2104 section 5), kind byte
+  included; a frame that does not parse and authenticate raises :class:`FrameRejected`.
 """
 
 from __future__ import annotations

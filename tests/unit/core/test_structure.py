@@ -49,7 +49,6 @@ KNOWN_LONG_MODULES: dict[str, int] = {
 }
 # Module docstrings over MAX_DOCSTRING_LINES: path -> their length when allowlisted.
 KNOWN_LONG_DOCSTRINGS: dict[str, int] = {
-    "marted/operator/protocol.py": 16,
 }
 
 
