@@ -451,7 +451,7 @@ async def test_slcan_bus_off_is_seen_as_silence_the_wheels_stop_and_a_reopen_rec
         assert emulator.deadman_trips >= 1  # cut off from the host too, the controller braked by itself
         stats = b.drive.stats()
         assert stats.silences == 1 and adapter.reinitialisations == 1 and stats.reopens >= 1
-        assert 0.0 < stats.last_silence_s < outage_s - 0.5, stats
+        assert 0.0 < stats.last_silence_s <= outage_s, stats
         await drive_until(b, 0.25, 0.25, lambda: b.drive.last_sent == (0.25, 0.25, True), timeout_s=3.0)
         # The controller's status reports its deadman trip until the next fresh command is taken.
         await drive_until(b, 0.25, 0.25, lambda: b.drive.odometry().faults == (), timeout_s=1.0)

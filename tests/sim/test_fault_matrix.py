@@ -254,7 +254,8 @@ def test_motion_that_never_stops_ends_the_mission_with_the_reason() -> None:
 
     out = clock.run(run_mission(_config(zeroing_attempts=3, zeroing_retry_s=1.0), hook=hook), virtual=True)
     _check_common(out, watch)
-    assert out.mission.ended.startswith("aborted: gyro zeroing failed 3 times"), out.mission.ended
+    assert out.mission.ended.startswith("aborted: rover is not still"), out.mission.ended
+    assert out.mission.ended.endswith("(tried 3 times)"), out.mission.ended
     assert "deg/s" in out.mission.ended
 
 

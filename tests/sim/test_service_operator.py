@@ -110,11 +110,11 @@ async def test_operator_starts_pauses_resumes_and_estops_a_run(tmp_path: Path) -
             assert t.paused
             # An operator whose clock is an hour ahead resumes the run.
             rc, doc = await _skewed_cli(3600.0, *cli, "resume")
-            assert (rc, doc["outcome"]) == (0, "accepted") and not daemon.paused
+            assert (rc, doc["outcome"]) == (0, "accepted") and not daemon.board.paused
             # One an hour behind e-stops it.
             running_state = daemon.state_name
             rc, doc = await _skewed_cli(-3600.0, *cli, "estop")
-            assert (rc, doc["outcome"]) == (0, "accepted") and daemon.estopped, running_state
+            assert (rc, doc["outcome"]) == (0, "accepted") and daemon.board.estopped, running_state
             captured.append(p.encode_command(key, session, 3, p.Command.ESTOP))
             assert (await _raw_command(raw, key, captured[2])).outcome == p.Outcome.ACCEPTED
             assert (await client.send(p.Command.STATUS)).outcome == p.Outcome.ACCEPTED
@@ -146,13 +146,13 @@ async def test_operator_starts_pauses_resumes_and_estops_a_run(tmp_path: Path) -
             assert (answer.kind, answer.reason, answer.echo_session) == (
                 p.Kind.CHALLENGE, p.Reason.UNKNOWN_SESSION, session)
         await asyncio.sleep(0.3)
-        assert not daemon.estopped and not daemon.paused and daemon.state_name == "idle"
+        assert not daemon.board.estopped and not daemon.board.paused and daemon.state_name == "idle"
         assert link.stats().rejected == {"unknown_session": 3}
         # The operator's own client simply opens a session and is obeyed.
         t0 = time.perf_counter()
         rc, doc = await _skewed_cli(-3600.0, "operator", "--host", host, "--port", str(port), "--key",
                                     str(key_path), "estop")
-        assert (rc, doc["outcome"]) == (0, "accepted") and daemon.estopped, time.perf_counter() - t0
+        assert (rc, doc["outcome"]) == (0, "accepted") and daemon.board.estopped, time.perf_counter() - t0
     finally:
         raw.close()
         stop.set()

@@ -12,6 +12,7 @@ from marted import hal
 from marted.clock import LoopClock, run
 from marted.config import Config
 from marted.messages import RangeCode
+from marted.sim.backends import factories
 from marted.sim.dust import DustField
 from marted.sim.lidar_model import beam_dirs, sensor_pose, simulate_echo_scan, simulate_scan
 from marted.sim.rig import SimRig
@@ -93,7 +94,7 @@ def test_sim_lidar_sends_what_the_stream_command_asks_for() -> None:
     async def scans(config: Config) -> list:
         clock = LoopClock(asyncio.get_running_loop())
         rig = SimRig.from_config(config, clock, World.flat(config))
-        dev = hal.open_devices(config, clock, rig)
+        dev = hal.open_devices(config, clock, {"sim": factories(rig)})
         await dev.lidar.start()
         out = [await dev.lidar.scan() for _ in range(2)]
         await dev.lidar.stop()
