@@ -41,6 +41,11 @@ _ERROR_FRAME_LAYOUT: dict[str, tuple[int, int]] = {
 ERROR_FRAME_CONDITIONS: tuple[str, ...] = tuple(_ERROR_FRAME_LAYOUT)
 
 
+
+# The error classes of the frame's identifier (linux/can/error.h), in the order they are reported.
+_CLASS_NAMES = ((_ERR_PROT, "protocol_violation"), (_ERR_TRX, "transceiver"), (_ERR_ACK, "no_ack"),
+                (_ERR_BUSOFF, "bus_off"), (_ERR_BUSERROR, "bus_error"), (_ERR_RESTARTED, "restarted"))
+
 def decode_error_frame(arbitration_id: int, data: bytes) -> tuple[str, ...]:
     """Names of the conditions a SocketCAN error frame reports (empty: none we know)."""
     names: list[str] = []
@@ -58,18 +63,7 @@ def decode_error_frame(arbitration_id: int, data: bytes) -> tuple[str, ...]:
             names.append("error_warning")
         elif status & _CRTL_ACTIVE:
             names.append("error_active")
-    if arbitration_id & _ERR_PROT:
-        names.append("protocol_violation")
-    if arbitration_id & _ERR_TRX:
-        names.append("transceiver")
-    if arbitration_id & _ERR_ACK:
-        names.append("no_ack")
-    if arbitration_id & _ERR_BUSOFF:
-        names.append("bus_off")
-    if arbitration_id & _ERR_BUSERROR:
-        names.append("bus_error")
-    if arbitration_id & _ERR_RESTARTED:
-        names.append("restarted")
+    names += [name for bit, name in _CLASS_NAMES if arbitration_id & bit]
     return tuple(names)
 
 
