@@ -259,6 +259,16 @@ class MissionConfig(Section):
     sweep_spacing_m: Annotated[float, Field(gt=0.1, le=5.0)] = 1.2
     sweep_sector_deg: Annotated[float, Field(gt=0, le=180)] = 30.0
     max_fix_attempts: Annotated[int, Field(ge=1, le=20)] = 4
+    # Ground the map knows: seen by a sweep from at most this far. A route over known ground
+    # is driven without sweeping again (later cycles cross the mapped obstacle field at once).
+    known_view_m: Annotated[float, Field(gt=0, le=5.0)] = 2.0
+    # Fixes on the move: one every this often while a leg is driven; a leg then ends without a
+    # stop to relocalize when the last accepted fix is at most fix_max_age_s old.
+    moving_fix_interval_s: Annotated[float, Field(gt=0, le=10.0)] = 0.5
+    fix_max_age_s: Annotated[float, Field(ge=0, le=60.0)] = 1.5
+    # A waypoint where the path turns by at most 45 deg is flown as an arc at the turn-rate
+    # limit, passing at most this far inside it (0: always stop and turn in place).
+    arc_max_deviation_m: Annotated[float, Field(ge=0, le=0.5)] = 0.05
     # No path: how often one travel may back up to a place to turn and plan again; how far the
     # rover drives toward the goal for a nearer look and the side step of the candidate points;
     # how far it may back up, in steps of; reverse legs only within the align angle (no spin).

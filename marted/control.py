@@ -24,6 +24,13 @@ if TYPE_CHECKING:
     from marted.config import RoverConfig
 
 
+# The largest turn at a waypoint flown as an arc (the planner's lattice turns by 45 deg steps).
+MAX_ARC_TURN_RAD = math.radians(45.0)
+# Heading error beyond which a leg turns in place again; a leg entered on an arc allows its turn.
+SPIN_ABOVE_RAD = math.radians(30.0)
+ARC_SPIN_ABOVE_RAD = MAX_ARC_TURN_RAD + math.radians(5.0)
+
+
 @dataclass(frozen=True, slots=True)
 class FollowParams:
     max_speed_m_s: float
@@ -61,12 +68,34 @@ def _wheels(v_m_s: float, omega_rad_s: float, track_m: float) -> tuple[float, fl
     return v_m_s - half, v_m_s + half
 
 
+def corner(p: FollowParams, turn_rad: float, max_deviation_m: float) -> tuple[float, float]:
+    """(speed m/s, handover m) to fly a waypoint where the path turns by ``turn_rad`` as an arc.
+
+    At the turn-rate limit an arc of speed v has radius r = v / omega_max; tangent to both legs
+    it starts b = r tan(turn / 2) before the waypoint and passes inside it by
+    r (1 / cos(turn / 2) - 1), which ``max_deviation_m`` bounds. (0, 0): stop and turn in place.
+    """
+    half = 0.5 * abs(turn_rad)
+    if half < 1e-6:
+        return p.max_speed_m_s, 0.0
+    if half >= 0.5 * MAX_ARC_TURN_RAD + 1e-9:
+        return 0.0, 0.0
+    r_m = max_deviation_m / (1.0 / math.cos(half) - 1.0)
+    v = min(p.max_speed_m_s, r_m * p.max_turn_rate_rad_s)
+    if v < 2.0 * p.min_speed_m_s:
+        return 0.0, 0.0
+    return v, v / p.max_turn_rate_rad_s * math.tan(half)
+
+
 def follow_step(
     x_m: float, y_m: float, yaw_rad: float,
     start_xy: tuple[float, float], goal_xy: tuple[float, float],
     p: FollowParams, turning: bool,
     final_yaw_rad: float | None = None,
     reverse: bool = False,
+    exit_speed_m_s: float = 0.0,
+    handover_m: float = 0.0,
+    spin_above_rad: float = SPIN_ABOVE_RAD,
 ) -> FollowCommand:
     """One control step toward ``goal_xy`` along the leg from ``start_xy``.
 
@@ -75,6 +104,10 @@ def follow_step(
     With ``final_yaw_rad``, a leg of zero length becomes a pure turn to that yaw.
     With ``reverse`` the rover drives the leg backwards: it aligns its back with the leg
     (heading error against yaw + pi) and commands a negative speed.
+    With ``exit_speed_m_s`` (see :func:`corner`) the leg ends ``handover_m`` before its goal at
+    that speed, still moving, for the next leg to turn on as an arc: a leg entered moving
+    (``turning`` False, ``spin_above_rad`` ``ARC_SPIN_ABOVE_RAD``) steers onto its line at the
+    turn-rate limit; otherwise a heading error over ``spin_above_rad`` is a turn in place.
     """
     sx, sy = start_xy
     gx, gy = goal_xy
@@ -97,13 +130,19 @@ def follow_step(
     cross = -rx * uy + ry * ux
     remaining = length - along
     e = wrap_pi(facing - yaw_rad)
-    if remaining <= p.arrive_tolerance_m:
+    moving_exit = exit_speed_m_s > 0.0 and not reverse
+    if remaining <= (max(handover_m, p.arrive_tolerance_m) if moving_exit else p.arrive_tolerance_m):
+        if moving_exit:
+            left, right = _wheels(exit_speed_m_s * max(0.0, math.cos(e)), 0.0, p.track_m)
+            return FollowCommand(left, right, "arrived", e, cross, remaining)
         return FollowCommand(0.0, 0.0, "arrived", e, cross, remaining)
-    if (turning or abs(e) > math.radians(30.0)) and abs(e) > p.heading_tolerance_rad:
+    if (turning or abs(e) > spin_above_rad) and abs(e) > p.heading_tolerance_rad:
         return _turn(e, p, cross, remaining)
     # Steer back to the line: aim at the heading that closes the cross-track error.
     v_max = min(p.max_speed_m_s, p.reverse_speed_m_s) if reverse else p.max_speed_m_s
-    v = min(v_max, math.sqrt(2.0 * p.max_accel_m_s2 * max(remaining, 0.0)))
+    v_end = min(exit_speed_m_s, v_max) if moving_exit else 0.0
+    to_end = max(remaining - (handover_m if moving_exit else 0.0), 0.0)
+    v = min(v_max, math.sqrt(v_end * v_end + 2.0 * p.max_accel_m_s2 * to_end))
     v = max(v, p.min_speed_m_s) * max(0.0, math.cos(e))
     # The motion direction turns with the yaw either way, so the same law closes the error:
     # turning clockwise moves a rover left of the line (cross > 0) back to the right of its

@@ -10,17 +10,23 @@ with its fallback tiers (thesis 5). The daemon's task steps feed it; the mission
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
+import numpy as np
+from scipy import ndimage
+
 from marted.arena import ArenaMap
 from marted.attitude import ahrs, zeroing
 from marted.config import Config
+from marted.geometry import wrap_pi
 from marted.localization.matching import Fix, Localizer, PosePrior
 from marted.localization.tracker import FixDecision, PoseTracker
-from marted.messages import Attitude, ImuSample, LidarScan, OccupancyGrid, Pose2D, Waypoint, WheelOdometry
+from marted.messages import Attitude, FloatArray, ImuSample, LidarScan, OccupancyGrid, Pose2D, Waypoint, WheelOdometry
 from marted.perception.detect import detect_sweep
 from marted.perception.echo import EchoFilter
 from marted.perception.grid import MapFusion, arena_grid
@@ -32,8 +38,24 @@ from marted.planning.replan import Replanner
 from marted.planning.tiers import TierMaps, build_tier_maps
 
 HISTORY = 2000  # poses and attitudes kept for sweep assembly (>= 10 s at 62.5 Hz)
+TRACK_HISTORY = 128  # tracked states at their own times, for fixes from scans taken on the move
+# A scan newer than the last tracked state is met by extrapolating at most this far.
+EXTRAPOLATE_MAX_S = 0.1
 # Wheel speed older than this is not used to remove the centripetal acceleration of turns.
 SPEED_FRESH_S = 0.2
+
+
+def _lerp_track(track: Sequence[tuple[float, float, float, float]], t_s: float) -> tuple[float, float, float]:
+    """(x, y, yaw) of a time-sorted track at ``t_s``: between its states, or on from its last
+    two for at most ``EXTRAPOLATE_MAX_S``; the first state before the track."""
+    k = bisect.bisect_right([e[0] for e in track], t_s)
+    if k == 0 or len(track) == 1:
+        return track[0][1:] if k == 0 else track[-1][1:]
+    i, j = (k - 1, k) if k < len(track) else (len(track) - 2, len(track) - 1)
+    (ta, xa, ya, wa), (tb, xb, yb, wb) = track[i], track[j]
+    span = tb - ta
+    f = 0.0 if span <= 0 else min((t_s - ta) / span, 1.0 + EXTRAPOLATE_MAX_S / span)
+    return xa + f * (xb - xa), ya + f * (yb - ya), wrap_pi(wa + f * wrap_pi(wb - wa))
 
 
 @dataclass(frozen=True)
@@ -61,6 +83,7 @@ class Estimator:
         self.localizer = Localizer(config.rover, config.arena, config.localization)
         self.tracker = PoseTracker(config.rover, config.localization)
         self.poses: deque[Pose2D] = deque(maxlen=HISTORY)
+        self.track: deque[tuple[float, float, float, float]] = deque(maxlen=TRACK_HISTORY)
         self.odometry: WheelOdometry | None = None
         self.region: Region = arena_region(self.arena.length_m, self.arena.width_m,
                                            config.perception.onboard_wall_margin_m)
@@ -111,8 +134,56 @@ class Estimator:
         if self.odometry is not None and odom.t_s <= self.odometry.t_s:
             return False
         self.odometry = odom
-        self.tracker.on_odometry(odom, self.attitude.yaw_rad if self.attitude is not None else None)
+        self.tracker.on_odometry(odom, self.yaw_at(odom.t_s))
+        state = self.tracker.state
+        if state is not None:
+            self.track.append((state.t_s, float(state.mean[0]), float(state.mean[1]), float(state.mean[2])))
         return True
+
+    def yaw_at(self, t_s: float) -> float | None:
+        """The AHRS yaw at ``t_s`` (between the attitudes around it; the latest for a later time).
+
+        The turn of a wheel-odometry step is the AHRS yaw increment between the samples' own
+        times: the latest attitude is up to a drive period newer than the odometry, which while
+        turning at 45 deg/s is two degrees of heading put on the wrong step.
+        """
+        att = self.attitudes
+        if not att:
+            return None
+        if t_s >= att[-1].t_s:
+            return att[-1].yaw_rad
+        k = bisect.bisect_right([a.t_s for a in att], t_s)
+        if k == 0:
+            return att[0].yaw_rad
+        a, b = att[k - 1], att[k]
+        f = 0.0 if b.t_s <= a.t_s else (t_s - a.t_s) / (b.t_s - a.t_s)
+        return wrap_pi(a.yaw_rad + f * wrap_pi(b.yaw_rad - a.yaw_rad))
+
+    def timing_cov(self, sweep_s: float) -> FloatArray:
+        """Sensor-pose covariance from motion over the uncertainty of a scan's time against the
+        track: the track is sampled once per odometry step and a scan not deskewed spreads over
+        ``sweep_s`` (each uniform: variance T^2 / 12), at the current speed and turn rate (the
+        sensor ``lidar_forward_m`` ahead of the body also moves with the turn)."""
+        track = self.track
+        step_s = track[-1][0] - track[-2][0] if len(track) >= 2 else 0.0
+        var_t = (step_s * step_s + sweep_s * sweep_s) / 12.0
+        odo, rate = self.odometry, self.body_rate_rad_s
+        v = 0.0 if odo is None else 0.5 * (odo.left_m_s + odo.right_m_s)
+        w = 0.0 if rate is None else float(rate[2])
+        lever = self.config.rover.lidar_forward_m * w
+        pos = (v * v + lever * lever) * var_t
+        return np.diag([pos, pos, w * w * var_t])
+
+    def body_at(self, t_s: float) -> tuple[float, float, float] | None:
+        """The tracked body pose (x, y, yaw) at ``t_s``: interpolated between the tracked states
+        around it, or extrapolated from the last two (at most ``EXTRAPOLATE_MAX_S``) for a scan
+        newer than the last odometry. None before tracking starts."""
+        state, track = self.tracker.state, self.track
+        if state is None:
+            return None
+        if not track:
+            return float(state.mean[0]), float(state.mean[1]), float(state.mean[2])
+        return _lerp_track(track, t_s)
 
     def record_pose(self, t_s: float) -> Pose2D | None:
         """The tracked pose now, kept in the history sweeps are assembled from."""
@@ -124,9 +195,10 @@ class Estimator:
     def pose(self) -> Pose2D | None:
         return self.tracker.pose()
 
-    def tracked_inputs(self) -> tuple[float | None, PosePrior | None]:
-        """The yaw hint and pose prior a tracked fix takes, read now (on the loop, not in a worker)."""
-        return self.tracker.yaw_hint_rad(), self.tracker.sensor_prior()
+    def tracked_inputs(self, at: tuple[float, float, float] | None = None) -> tuple[float | None, PosePrior | None]:
+        """The yaw hint and pose prior a tracked fix takes, read now (on the loop, not in a worker);
+        ``at``: the body pose at the scan's time (:meth:`body_at`) for a scan taken on the move."""
+        return self.tracker.yaw_hint_rad(at), self.tracker.sensor_prior(at)
 
     def localize(self, scan: LidarScan, *, initial: bool, yaw_hint_rad: float | None = None,
                  prior: PosePrior | None = None) -> Fix:
@@ -138,12 +210,29 @@ class Estimator:
             return self.localizer.fix_scan(scan, initial=False, yaw_hint_rad=yaw_hint_rad)
         return self.localizer.fix_tracked(scan, yaw_hint_rad, prior)
 
-    def apply_fix(self, fix: Fix, t_s: float, *, initial: bool) -> FixDecision:
-        """Give a good fix to the tracker: it starts the track, or passes its consistency gate."""
+    def apply_fix(self, fix: Fix, t_s: float, *, initial: bool,
+                  at: tuple[float, float, float] | None = None, sweep_s: float = 0.0) -> FixDecision:
+        """Give a good fix to the tracker: it starts the track, or passes its consistency gate.
+
+        ``at``: the tracked body pose at the scan's time (a scan taken on the move): the
+        correction found there moves the track now, and the tracked history with it, so a
+        later scan's pose is taken from the corrected track. Such a fix carries the motion over
+        its timing uncertainty as well (:meth:`timing_cov`; ``sweep_s``: the scan's own
+        duration not deskewed).
+        """
         if initial or self.tracker.state is None:
             self.tracker.initialize(fix, t_s, self.attitude.yaw_rad if self.attitude is not None else None)
+            self.track.clear()
             return FixDecision(True, True, 0.0, "initial fix")
-        return self.tracker.on_fix(fix, t_s)
+        before = self.tracker.state.mean[:3].copy()
+        if at is not None:
+            fix = replace(fix, cov=fix.cov + self.timing_cov(sweep_s))
+        decision = self.tracker.on_fix(fix, t_s, at)
+        if decision.accepted:
+            dx, dy, dyaw = (float(v) for v in self.tracker.state.mean[:3] - before)
+            self.track = deque(((t, x + dx, y + dy, wrap_pi(w + dyaw)) for t, x, y, w in self.track),
+                               maxlen=TRACK_HISTORY)
+        return decision
 
     # ------------------------------------------------------------------ map
     def assemble(self, scans: Sequence[LidarScan]) -> tuple[Sweep, list[BodyPose]] | None:
@@ -211,6 +300,36 @@ class Estimator:
             if not (0 <= r < free.shape[0] and 0 <= c < free.shape[1] and free[r, c]):
                 return False
         return True
+
+    def known_along_m(self, points_xy: Sequence[tuple[float, float]], half_width_m: float, max_view_m: float,
+                      x_band_m: tuple[float, float]) -> float:
+        """How far along the polyline the map already knows the ground the rover would cover.
+
+        A cell is known when a sweep saw it from at most ``max_view_m`` (the map keeps each
+        cell's nearest view) or it is a fixed wall. Only cells with x inside ``x_band_m`` (the
+        obstacle band) need to be known; the path's corridor is ``half_width_m`` to each side.
+        Returns the length up to the first point whose corridor holds an unknown cell (the whole
+        length when none does).
+        """
+        fusion, grid = self.fusion, self.grid
+        res = grid.resolution_m
+        rows, cols = grid.cells.shape
+        cx = grid.origin_x_m + (np.arange(cols) + 0.5) * res
+        unknown = ~((fusion.range_m <= max_view_m) | fusion.fixed)
+        unknown &= ((cx >= x_band_m[0]) & (cx <= x_band_m[1]))[None, :]
+        radius = max(1, math.ceil(half_width_m / res))
+        yy, xx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+        blocked = ndimage.binary_dilation(unknown, structure=(xx * xx + yy * yy) * res * res <= half_width_m ** 2)
+        done_m = 0.0
+        for (x0, y0), (x1, y1) in itertools.pairwise(points_xy):
+            length = math.hypot(x1 - x0, y1 - y0)
+            n = max(1, math.ceil(length / (0.5 * res)))
+            for k in range(n + 1):
+                r, c = grid.cell_of(x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n)
+                if 0 <= r < rows and 0 <= c < cols and blocked[r, c]:
+                    return done_m + length * k / n
+            done_m += length
+        return done_m
 
     def tier1_maps(self, seen_only: bool) -> TierMaps:
         cached = self._turn_maps.get(seen_only)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 class Metrics:
     fixes: int = 0
     fixes_rejected: int = 0
+    moving_fixes: int = 0  # of the fixes, those from scans taken on the move
     residual_tilt_rad: deque[float] = field(default_factory=lambda: deque(maxlen=200_000))
     imu_samples: int = 0
     imu_rejected: int = 0

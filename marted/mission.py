@@ -238,7 +238,11 @@ class Mission:
         else:
             raise MissionAborted("no initial localization")
 
-    async def relocalize(self) -> None:
+    async def relocalize(self, *, fresh_ok: bool = False) -> None:
+        """A fix standing still; with ``fresh_ok`` none when a fix on the move is recent enough
+        (``mission.fix_max_age_s``)."""
+        if fresh_ok and self.d.fix_age_s <= self.mc.fix_max_age_s:
+            return
         fix = await self.d.localize(initial=False)
         if not fix.ok:
             log.warning("relocalize_failed", reason=fix.reason)

@@ -25,25 +25,24 @@ from marted.attitude import zeroing
 from marted.bus import Bus
 from marted.clock import Clock, hold_time, within
 from marted.config import Config, state_path
+from marted.control import FollowParams
 from marted.errors import DeviceError
 from marted.estimator import Estimator
 from marted.faults import FaultBoard, MissionFault
+from marted.fixes import fix_from_scan, fixes_on_the_move
 from marted.io.calibration import write_calibration
 from marted.localization.matching import Fix
-from marted.localization.tracker import body_from_sensor
 from marted.messages import Attitude, ImuSample, LidarScan, Pose2D, Waypoint
 from marted.metrics import Metrics
-from marted.perception.result import Detection, PerceptionError
-from marted.perception.sweep import ground_range_pitches
+from marted.perception.result import Detection
 from marted.planning.planner import PlanningError, PlanResult
 from marted.steps import DeviceSteps, Leg
+from marted.sweeps import sweep, sweep_pitches_rad
 from marted.zeroing import run_zeroing
 
 log = structlog.get_logger(__name__)
 
 T = TypeVar("T")
-# Scans a sweep takes at its last gimbal offset, while the servos catch up (see Primitives.sweep).
-SWEEP_TAIL_SCANS = 4
 # Niceness of the worker that runs localization, detection and planning (see Primitives.offload).
 WORK_NICE = 5
 # Waits closer than this to their end are done (float sums of virtual time never meet exactly).
@@ -82,6 +81,13 @@ class _DaemonZeroingIo:
         return self.rover.clock.now_s()
 
 
+async def _finish(task: asyncio.Future[None]) -> None:
+    """Cancel a helper task and wait for it; its MissionFault (if any) is the leg's too."""
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError, MissionFault):
+        await task
+
+
 class Primitives:
     """What the mission may ask of the rover."""
 
@@ -92,6 +98,8 @@ class Primitives:
         self._set_state = set_state
         self.state_name = "idle"
         self.offsets_changed_s = -math.inf  # when a sweep last moved the scan plane off level
+        self.wheels_moved_s = math.inf  # when the last leg ended (infinite: maybe moving)
+        self.last_fix_t_s = -math.inf  # the scan time of the last accepted fix
         self._executor: ThreadPoolExecutor | None = None
 
     # ------------------------------------------------------------------ state and faults
@@ -174,9 +182,12 @@ class Primitives:
                 await asyncio.sleep(min(left, 0.1))
 
     async def stop_wheels(self, settle_s: float = 0.3) -> None:
-        """End any leg and let the rover settle (a fault, pause or e-stop ends the wait at once)."""
+        """End any leg and let the rover settle (a fault, pause or e-stop ends the wait at once):
+        ``settle_s`` after the wheels last moved, so a rover already at rest does not wait."""
         self.halt()
-        await self.wait(settle_s)
+        # Infinite while a leg runs (the full settle), -infinite before any leg (none).
+        since_s = self.clock.now_s() - self.wheels_moved_s
+        await self.wait(min(settle_s, max(0.0, settle_s - since_s)))
 
     # ------------------------------------------------------------------ attitude
     async def collect_imu(self, window_s: float) -> list[ImuSample]:
@@ -249,83 +260,31 @@ class Primitives:
                 and self.clock.now_s() - self.offsets_changed_s > 0.5)
 
     async def level_gimbal(self, settle_s: float = 0.3) -> None:
+        """Level the scan plane; ``settle_s`` after the offsets last changed (none if level)."""
         self.set_gimbal_offsets(0.0, 0.0)
-        await self.wait(settle_s)
+        await self.wait(max(0.0, settle_s - (self.clock.now_s() - self.offsets_changed_s)))
 
     async def localize(self, *, initial: bool) -> Fix:
         """Stop, level the LIDAR, take one scan and fix the pose (thesis 3.2)."""
         await self.stop_wheels()
         await self.level_gimbal()
         scan = (await self.take_scans(1))[0]
-        hint, prior = (None, None) if initial else self.core.tracked_inputs()
-        fix = await self.offload(lambda: self.core.localize(scan, initial=initial, yaw_hint_rad=hint, prior=prior))
-        if not fix.ok:
-            log.warning("no_fix", reason=fix.reason)
-            return fix
-        self.metrics.fixes += 1
-        before = self.core.pose()
-        decision = self.core.apply_fix(fix, self.clock.now_s(), initial=initial)
-        if not decision.accepted:
-            self.metrics.fixes_rejected += 1
-            log.warning("fix_rejected", reason=decision.reason)
-        after = self.core.pose()
-        z, cov = body_from_sensor(fix, self.core.tracker.lidar_forward_m)
-        body = Pose2D(scan.t_s, float(z[0]), float(z[1]), float(z[2]), cov)
-        self.bus.publish(topics.FIX, topics.FixEvent(scan, fix, body, initial, decision.accepted, decision.reason,
-                                                     after))
-        log.info("fix", x_m=round(fix.x_m, 3), y_m=round(fix.y_m, 3), yaw_deg=round(math.degrees(fix.yaw_rad), 2),
-                 accepted=decision.accepted, moved_m=None if before is None or after is None else
-                 round(math.hypot(after.x_m - before.x_m, after.y_m - before.y_m), 3))
-        return fix
+        return await self._fix(scan, initial=initial, moving=False)
+
+    @property
+    def fix_age_s(self) -> float:
+        """Time since the scan of the last accepted fix (infinite before the first)."""
+        return self.clock.now_s() - self.last_fix_t_s
+
+    async def _fix(self, scan: LidarScan, *, initial: bool, moving: bool) -> Fix:
+        return await fix_from_scan(self, scan, initial=initial, moving=moving)
 
     def sweep_pitches_rad(self) -> list[float]:
-        """Gimbal pitch offsets of one sweep (positive: beam down), far ground first."""
-        cfg = self.config.sass
-        if cfg.sweep_spacing == "ground_range":
-            pitches = ground_range_pitches(self.config.rover.lidar_height_m, cfg.sweep_near_m, cfg.sweep_far_m,
-                                           cfg.sweep_scans)
-            return [float(p) for p in pitches[::-1]]
-        top, bottom = math.radians(cfg.sweep_max_pitch_deg), math.radians(cfg.sweep_min_pitch_deg)
-        n = cfg.sweep_scans
-        return [-(top + (bottom - top) * k / (n - 1)) for k in range(n)]
+        return sweep_pitches_rad(self.config)
 
     async def sweep(self) -> Detection | None:
         """Stop, pitch the LIDAR through the sweep, detect obstacles, merge them (thesis 4.2)."""
-        await self.stop_wheels()
-        pitches = self.sweep_pitches_rad()
-        self.set_gimbal_offsets(0.0, pitches[0])
-        await self.wait(0.3)
-        # One offset per scan period, each sent to the servos at once: left to the 100 ms gimbal
-        # task only every fourth offset would reach them, and the far scan lines would lie four
-        # times as far apart as planned. Each scan carries the gimbal angles at its own time, so
-        # the servo lag does not matter for assembly; a few more scans at the last offset let
-        # the servos arrive at the steep end.
-        scans_task = asyncio.ensure_future(self.take_scans(len(pitches) + SWEEP_TAIL_SCANS))
-        try:
-            for pitch in pitches:
-                self.set_gimbal_offsets(0.0, pitch)
-                await self.steps.gimbal()
-                await asyncio.sleep(0.025)
-            scans = await scans_task
-        finally:
-            if not scans_task.done():
-                scans_task.cancel()
-            self.set_gimbal_offsets(0.0, 0.0)
-        placed = self.core.assemble(scans)
-        if placed is None:
-            return None
-        sweep, bodies = placed
-        try:
-            detection = await self.offload(self.core.detect, sweep)
-        except PerceptionError as err:
-            log.warning("sweep_failed", error=str(err))
-            return None
-        self.metrics.sweeps += 1
-        grid = self.core.add_detection(detection)
-        self.bus.publish(topics.SWEEP, topics.SweepEvent(self.clock.now_s(), scans, bodies, sweep, detection, grid))
-        log.info("sweep", obstacles=len(detection.obstacles),
-                 rocks=len(detection.rocks), craters=len(detection.craters))
-        return detection
+        return await sweep(self)
 
     # ------------------------------------------------------------------ plans and legs
     async def plan(self, goal_xy: tuple[float, float], goal_yaw_rad: float | None = None) -> PlanResult:
@@ -350,16 +309,22 @@ class Primitives:
 
     async def drive_leg(self, start_xy: tuple[float, float], goal_xy: tuple[float, float],
                         final_yaw_rad: float | None = None, timeout_s: float = 60.0,
-                        reverse: bool = False) -> None:
+                        reverse: bool = False, *, exit_speed_m_s: float = 0.0, handover_m: float = 0.0,
+                        entered_moving: bool = False) -> None:
         """Turn toward ``goal_xy`` and drive there (or only turn to ``final_yaw_rad``).
 
         With ``reverse`` the rover backs along the leg without a turn in place first (it steers
         onto the line while moving, and spins only when more than 30 deg off): the leg retraces
-        ground it drove, where there may be no room to turn.
+        ground it drove, where there may be no room to turn. With ``exit_speed_m_s`` the leg
+        ends ``handover_m`` before its goal still moving, and the next leg (``entered_moving``)
+        turns onto its line as an arc (:func:`marted.control.corner`).
         """
-        leg = Leg(start_xy, goal_xy, final_yaw_rad, turning=not reverse, reverse=reverse)
+        leg = Leg(start_xy, goal_xy, final_yaw_rad, turning=not (reverse or entered_moving), reverse=reverse,
+                  exit_speed_m_s=exit_speed_m_s, handover_m=handover_m, entered_moving=entered_moving)
         self.steps.leg = leg
+        self.wheels_moved_s = math.inf
         before = self.core.pose()
+        fixes = asyncio.ensure_future(fixes_on_the_move(self, leg)) if self.core.pose() is not None else None
         try:
             try:
                 await within(leg.done.wait(), timeout_s)
@@ -367,6 +332,9 @@ class Primitives:
                 self.set_fault("drive", f"leg to {goal_xy} not reached in {timeout_s:.0f} s")
             self.check()
         finally:
+            self.wheels_moved_s = math.inf if exit_speed_m_s > 0.0 else self.clock.now_s()
+            if fixes is not None:
+                await _finish(fixes)
             if self.steps.leg is leg:
                 self.steps.leg = None
             after = self.core.pose()
@@ -379,6 +347,10 @@ class Primitives:
             raise MissionFault({"pose": "no pose to turn from"})
         await self.drive_leg((pose.x_m, pose.y_m), (pose.x_m, pose.y_m), yaw_rad, timeout_s=30.0)
 
+    @property
+    def follow_params(self) -> FollowParams:
+        return self.steps.follow_params
+
     def can_turn_at(self, x_m: float, y_m: float, *, seen_only: bool = False) -> bool:
         return self.core.can_turn_at(x_m, y_m, seen_only=seen_only)
 
@@ -388,6 +360,10 @@ class Primitives:
     def can_back_along(self, start_xy: tuple[float, float], end_xy: tuple[float, float],
                        step_m: float = 0.025, *, seen_only: bool = True) -> bool:
         return self.core.can_back_along(start_xy, end_xy, step_m, seen_only=seen_only)
+
+    def known_along_m(self, points_xy: list[tuple[float, float]], half_width_m: float, max_view_m: float,
+                      x_band_m: tuple[float, float]) -> float:
+        return self.core.known_along_m(points_xy, half_width_m, max_view_m, x_band_m)
 
     def pose(self) -> Pose2D:
         p = self.core.pose()

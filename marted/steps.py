@@ -22,7 +22,7 @@ from marted.attitude import ahrs, sass
 from marted.bus import Bus
 from marted.clock import Clock, within
 from marted.config import Config
-from marted.control import FollowCommand, FollowParams, follow_step
+from marted.control import ARC_SPIN_ABOVE_RAD, SPIN_ABOVE_RAD, FollowCommand, FollowParams, follow_step
 from marted.errors import DeviceError
 from marted.estimator import Estimator
 from marted.faults import FaultBoard
@@ -47,6 +47,11 @@ class Leg:
     final_yaw_rad: float | None = None
     turning: bool = True
     reverse: bool = False
+    # Flown through its end as an arc (marted.control.corner): the speed there and the
+    # distance before the end it hands over at; entered moving from such an arc.
+    exit_speed_m_s: float = 0.0
+    handover_m: float = 0.0
+    entered_moving: bool = False
     done: asyncio.Event = field(default_factory=asyncio.Event)
     last: FollowCommand | None = None
 
@@ -194,14 +199,15 @@ class DeviceSteps:
         leg = self.leg
         if leg is not None and pose is not None and not self.board.blocked and not leg.done.is_set():
             cmd = follow_step(pose.x_m, pose.y_m, pose.yaw_rad, leg.start_xy, leg.goal_xy, self.follow_params,
-                              leg.turning, leg.final_yaw_rad, leg.reverse)
+                              leg.turning, leg.final_yaw_rad, leg.reverse, leg.exit_speed_m_s, leg.handover_m,
+                              ARC_SPIN_ABOVE_RAD if leg.entered_moving else SPIN_ABOVE_RAD)
             leg.last = cmd
             if cmd.mode == "drive":
                 leg.turning = False
             if cmd.mode == "arrived":
                 leg.done.set()
-            else:
-                left, right = cmd.left_m_s, cmd.right_m_s
+            # Arrived at an arc's handover the rover keeps its speed until the next leg's step.
+            left, right = cmd.left_m_s, cmd.right_m_s
         command = DriveCommand(now, left, right)
         self.last_command = command
         try:

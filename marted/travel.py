@@ -9,6 +9,7 @@ along ground it has seen or driven to a place where it can turn, and plans again
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import TYPE_CHECKING
 
@@ -16,8 +17,10 @@ import structlog
 
 from marted.attitude.zeroing import ZeroingError
 from marted.config import Config
+from marted.control import corner
 from marted.faults import MissionAborted
 from marted.geometry import wrap_pi as _wrap
+from marted.messages import Waypoint
 from marted.planning.planner import PlanResult
 
 if TYPE_CHECKING:
@@ -126,12 +129,16 @@ class Travel:
             if math.hypot(goal_xy[0] - pose.x_m, goal_xy[1] - pose.y_m) < 0.08:
                 await self.d.turn_to(goal_yaw_rad)
                 return goal_xy
-            if sweep_ahead and self.in_obstacle_band(pose.x_m) and (
+            await self.snap_to_lattice()
+            plan, goal_xy = await self.plan_any([goal_xy] + [g for g in goals if g != goal_xy], goal_yaw_rad)
+            known = sweep_ahead and plan.ok and self.route_known(plan)
+            if sweep_ahead and not known and self.in_obstacle_band(pose.x_m) and (
                     last_sweep is None
                     or math.hypot(pose.x_m - last_sweep[0], pose.y_m - last_sweep[1]) > 0.8 * self.mc.sweep_spacing_m):
                 last_sweep = await self.sweep_facing(math.atan2(goal_xy[1] - pose.y_m, goal_xy[0] - pose.x_m))
-            await self.snap_to_lattice()
-            plan, goal_xy = await self.plan_any([goal_xy] + [g for g in goals if g != goal_xy], goal_yaw_rad)
+                await self.snap_to_lattice()
+                plan, goal_xy = await self.plan_any([goal_xy] + [g for g in goals if g != goal_xy], goal_yaw_rad)
+                known = plan.ok and self.route_known(plan)
             if not plan.ok:
                 no_path += 1
                 pose = self.d.pose()
@@ -158,7 +165,7 @@ class Travel:
                 pose = self.d.pose()
                 last_sweep = await self.sweep_facing(math.atan2(goal_xy[1] - pose.y_m, goal_xy[0] - pose.x_m))
                 continue
-            if sweep_ahead and len(plan.waypoints) >= 2 and self.in_obstacle_band(pose.x_m):
+            if sweep_ahead and not known and len(plan.waypoints) >= 2 and self.in_obstacle_band(pose.x_m):
                 first = plan.waypoints[1]
                 leg_heading = math.atan2(first.y_m - pose.y_m, first.x_m - pose.x_m)
                 sector_rad = math.radians(self.mc.sweep_sector_deg)
@@ -167,13 +174,29 @@ class Travel:
                     # The first leg heads where the last sweep did not look: look there first.
                     last_sweep = await self.sweep_facing(leg_heading)
                     continue
-            outcome = await self.follow(plan, sweep_ahead, last_sweep, trail)
+            outcome = await self.follow(plan, sweep_ahead and not known, last_sweep, trail)
             if outcome == "arrived":
                 await self.d.turn_to(goal_yaw_rad)
-                await self.m.relocalize()
+                await self.m.relocalize(fresh_ok=True)
                 pose = self.d.pose()
                 if math.hypot(goal_xy[0] - pose.x_m, goal_xy[1] - pose.y_m) < 0.15:
                     return goal_xy
+
+    def route_known(self, plan: PlanResult) -> bool:
+        """Whether the map knows all the obstacle-band ground the plan's path covers: seen by a
+        sweep from at most ``mission.known_view_m`` (the rover's half width and the planning
+        margin to each side). Such a route needs no sweep: the field's rocks and craters stay
+        where the map has them."""
+        points = [(w.x_m, w.y_m) for w in plan.waypoints]
+        if len(points) < 2:
+            return True
+        a, r = self.cfg.arena, self.cfg.rover
+        half_m = 0.5 * r.width_m + self.cfg.planning.margin_m
+        length = sum(math.hypot(q[0] - p[0], q[1] - p[1]) for p, q in itertools.pairwise(points))
+        # The arena places its rocks and craters in the obstacle area only: one at its edge has
+        # a part inside, which the map must know.
+        band = (a.start_zone_end_m, a.obstacle_zone_end_m)
+        return self.d.known_along_m(points, half_m, self.mc.known_view_m, band) >= length - 1e-6
 
     async def approach(self, goal_xy: tuple[float, float], last_sweep: tuple[float, float, float] | None,
                         trail: list[tuple[float, float]]) -> bool:
@@ -258,7 +281,7 @@ class Travel:
                         point, d_m = further, d_m + 0.1
                     self.m.state("back_up", f"{d_m:.2f} m to ({point[0]:.2f}, {point[1]:.2f})")
                     await self.d.drive_leg(here, point, reverse=True)
-                    await self.m.relocalize()
+                    await self.m.relocalize(fresh_ok=True)
                     return True
                 d_m += self.mc.backup_step_m
         log.warning("no_place_to_turn", x_m=round(here[0], 3), y_m=round(here[1], 3))
@@ -270,6 +293,7 @@ class Travel:
         """Drive the plan's legs, relocalizing at each waypoint; "replan" when a new sweep is due."""
         self.m.state("drive", f"{len(plan.waypoints) - 1} legs, tier {plan.tier}")
         wps = plan.waypoints
+        entered_moving = False
         for i in range(1, len(wps)):
             pose = self.d.pose()
             target = (wps[i].x_m, wps[i].y_m)
@@ -299,8 +323,13 @@ class Travel:
                     target = (pose.x_m + dx * d_m / length, pose.y_m + dy * d_m / length)
                     cut = True
             trail.append((pose.x_m, pose.y_m))
-            await self.d.drive_leg((pose.x_m, pose.y_m), target)
-            await self.m.relocalize()
+            arc = (0.0, 0.0) if cut or sweep_ahead or i + 1 >= len(wps) else self.arc_at(wps[i - 1], wps[i], wps[i + 1])
+            start = (wps[i - 1].x_m, wps[i - 1].y_m) if entered_moving else (pose.x_m, pose.y_m)
+            await self.d.drive_leg(start, target, exit_speed_m_s=arc[0], handover_m=arc[1],
+                                   entered_moving=entered_moving)
+            entered_moving = arc[0] > 0.0
+            if not entered_moving:
+                await self.m.relocalize(fresh_ok=True)
             if cut:
                 return "replan"
             if self.attitude_needs_recalibration():
@@ -311,6 +340,34 @@ class Travel:
                     # The attitude so far stays in use: a stop to recalibrate is not a fault.
                     log.warning("recalibration_skipped", reason=str(err))
         return "arrived"
+
+    def arc_at(self, a: Waypoint, b: Waypoint, c: Waypoint) -> tuple[float, float]:
+        """(speed, handover) to fly waypoint ``b`` as an arc from leg a-b onto leg b-c, or (0, 0)
+        to stop and turn there: the turn is at most 45 deg, both legs are longer than the arc's
+        tangent length, and every point of the arc is free in the tier-1 Forward Grid (the
+        rover's half width and the margin clear of every obstacle), seen ground or not."""
+        h1 = math.atan2(b.y_m - a.y_m, b.x_m - a.x_m)
+        h2 = math.atan2(c.y_m - b.y_m, c.x_m - b.x_m)
+        turn = _wrap(h2 - h1)
+        speed, hand_m = corner(self.d.follow_params, turn, self.mc.arc_max_deviation_m)
+        if speed <= 0.0 or hand_m <= 0.0:
+            return 0.0, 0.0
+        if min(math.hypot(b.x_m - a.x_m, b.y_m - a.y_m), math.hypot(c.x_m - b.x_m, c.y_m - b.y_m)) < 2.0 * hand_m:
+            return 0.0, 0.0
+        # The arc tangent to both legs: from hand_m before b to hand_m after it, centre inside.
+        r_m = hand_m / math.tan(0.5 * abs(turn))
+        p0 = (b.x_m - hand_m * math.cos(h1), b.y_m - hand_m * math.sin(h1))
+        side = math.copysign(1.0, turn)
+        cx, cy = p0[0] - side * r_m * math.sin(h1), p0[1] + side * r_m * math.cos(h1)
+        n = max(2, math.ceil(abs(turn) * r_m / 0.02))
+        points = []
+        for k in range(n + 1):
+            h = h1 + turn * k / n
+            points.append((cx + side * r_m * math.sin(h), cy - side * r_m * math.cos(h)))
+        for q0, q1 in itertools.pairwise(points):
+            if not self.d.can_back_along(q0, q1, seen_only=False):
+                return 0.0, 0.0
+        return speed, hand_m
 
     def attitude_needs_recalibration(self) -> bool:
         att = self.d.attitude

@@ -146,8 +146,8 @@ def gimbal_pitch_schedule(config: Config, offsets_rad: np.ndarray, roll_est_rad:
     apart far out, which hidden-ground cues read as crater shadows.)
     """
     from marted.attitude.sass import solve
-    from marted.primitives import SWEEP_TAIL_SCANS
     from marted.sim.servo_model import GimbalServos
+    from marted.sweeps import SWEEP_TAIL_SCANS
 
     scan_s = 0.025
     settle_s = 0.3

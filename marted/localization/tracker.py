@@ -133,13 +133,19 @@ def update_ahrs_yaw(state: TrackState, ahrs_yaw_rad: float, cfg: LocalizationCon
     return _update(state, nu, _H_YAW, R)
 
 
-def update_fix(state: TrackState, fix: Fix, cfg: LocalizationConfig,
-               lidar_forward_m: float) -> tuple[TrackState, FixDecision]:
-    """Gate and apply one LIDAR fix."""
+def update_fix(state: TrackState, fix: Fix, cfg: LocalizationConfig, lidar_forward_m: float,
+               at: tuple[float, float, float] | None = None) -> tuple[TrackState, FixDecision]:
+    """Gate and apply one LIDAR fix.
+
+    ``at``: the tracked body pose at the scan's time, for a fix from a scan taken on the move
+    (a delayed measurement): the innovation is taken against it and the correction applied to
+    the state now. Over the scan's latency (tens of ms) the motion's own correction is second
+    order (the displacement since the scan times the yaw correction: under 0.1 mm).
+    """
     if not fix.ok:
         return state, FixDecision(False, False, math.nan, f"no fix: {fix.reason}")
     z, R = body_from_sensor(fix, lidar_forward_m)
-    nu = z - state.mean[:3]
+    nu = z - (state.mean[:3] if at is None else np.asarray(at, dtype=float))
     nu[2] = wrap_pi(float(nu[2]))
     S = _H_FIX @ state.cov @ _H_FIX.T + R
     d2 = float(nu @ np.linalg.solve(S, nu))
@@ -228,13 +234,14 @@ class PoseTracker:
         self.state = update_ahrs_yaw(self.state, attitude.yaw_rad, self.cfg)
         return True
 
-    def on_fix(self, fix: Fix, t_s: float) -> FixDecision:
+    def on_fix(self, fix: Fix, t_s: float, at: tuple[float, float, float] | None = None) -> FixDecision:
+        """Apply a fix; ``at`` is the tracked body pose at the scan's time (see :func:`update_fix`)."""
         if self.state is None:
             if not fix.ok:
                 return FixDecision(False, False, math.nan, f"no fix: {fix.reason}")
             self.initialize(fix, t_s)
             return FixDecision(True, True, 0.0, "first fix starts tracking")
-        self.state, decision = update_fix(self.state, fix, self.cfg, self.lidar_forward_m)
+        self.state, decision = update_fix(self.state, fix, self.cfg, self.lidar_forward_m, at)
         return decision
 
     def pose(self) -> Pose2D | None:
@@ -244,15 +251,16 @@ class PoseTracker:
         m = self.state.mean
         return Pose2D(self.state.t_s, float(m[0]), float(m[1]), float(m[2]), self.state.cov[:3, :3].copy())
 
-    def sensor_prior(self) -> PosePrior | None:
+    def sensor_prior(self, at: tuple[float, float, float] | None = None) -> PosePrior | None:
         """The tracked SENSOR pose as a localizer prior (None before the first fix).
 
         Sigmas: the larger principal position sigma and the yaw sigma, with the fix floor under
-        them so a converged filter does not reject the fix that refines it.
+        them so a converged filter does not reject the fix that refines it. ``at``: the body
+        pose at an earlier time (a scan taken on the move) in place of the latest mean.
         """
         if self.state is None:
             return None
-        x, y, yaw = (float(v) for v in self.state.mean[:3])
+        x, y, yaw = (float(v) for v in (self.state.mean[:3] if at is None else at))
         c, s = math.cos(yaw), math.sin(yaw)
         J = np.array([[1.0, 0.0, -self.lidar_forward_m * s], [0.0, 1.0, self.lidar_forward_m * c], [0.0, 0.0, 1.0]])
         P = J @ self.state.cov[:3, :3] @ J.T
@@ -262,6 +270,8 @@ class PoseTracker:
                          max(sigma_m, 10.0 * self.cfg.fix_sigma_floor_m),
                          max(sigma_yaw, math.radians(10.0 * self.cfg.fix_sigma_floor_deg)))
 
-    def yaw_hint_rad(self) -> float | None:
+    def yaw_hint_rad(self, at: tuple[float, float, float] | None = None) -> float | None:
         """The sensor yaw to give the localizer (the LIDAR mount has no yaw of its own)."""
-        return None if self.state is None else float(self.state.mean[2])
+        if self.state is None:
+            return None
+        return float(self.state.mean[2] if at is None else at[2])

@@ -11,7 +11,7 @@ import math
 
 import pytest
 
-from marted.control import FollowCommand, FollowParams, follow_step
+from marted.control import ARC_SPIN_ABOVE_RAD, SPIN_ABOVE_RAD, FollowCommand, FollowParams, corner, follow_step
 from marted.geometry import wrap_pi
 
 PARAMS = FollowParams(max_speed_m_s=0.4, max_accel_m_s2=0.8, max_turn_rate_rad_s=math.radians(45.0), track_m=0.5)
@@ -142,3 +142,57 @@ def test_params_from_the_rover_section() -> None:
     p = FollowParams.from_config(rover)
     assert (p.max_speed_m_s, p.max_accel_m_s2, p.track_m) == (rover.max_speed_m_s, rover.max_accel_m_s2, rover.track_m)
     assert p.max_turn_rate_rad_s == pytest.approx(math.radians(30.0))
+
+
+@pytest.mark.parametrize("turn_deg", [10.0, 22.5, 45.0])
+def test_corner_arc_stays_within_its_deviation(turn_deg: float) -> None:
+    turn = math.radians(turn_deg)
+    v, hand_m = corner(PARAMS, turn, 0.05)
+    assert 0.0 < v <= PARAMS.max_speed_m_s
+    r_m = v / PARAMS.max_turn_rate_rad_s
+    assert hand_m == pytest.approx(r_m * math.tan(0.5 * turn))
+    assert r_m * (1.0 / math.cos(0.5 * turn) - 1.0) <= 0.05 + 1e-9
+
+
+def test_corner_refuses_sharp_turns_and_zero_deviation() -> None:
+    assert corner(PARAMS, math.radians(90.0), 0.05) == (0.0, 0.0)
+    assert corner(PARAMS, math.radians(45.0), 0.0) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("turn_deg", [45.0, -45.0, 20.0])
+def test_a_corner_flown_as_an_arc_keeps_moving_and_stays_near_the_path(turn_deg: float) -> None:
+    """Closed loop through a waypoint: leg 1 hands over moving, leg 2 is entered on the arc; the
+    body never stops, never spins in place, and stays within a few cm of the polyline."""
+    turn = math.radians(turn_deg)
+    a, b = (0.0, 0.0), (2.0, 0.0)
+    c = (b[0] + 2.0 * math.cos(turn), b[1] + 2.0 * math.sin(turn))
+    v_c, hand_m = corner(PARAMS, turn, 0.05)
+    x, y, yaw = 0.0, 0.0, 0.0
+    worst_m, modes, speeds = 0.0, set(), []
+    for start, goal, exit_v, hand, entered in ((a, b, v_c, hand_m, False), (b, c, 0.0, 0.0, True)):
+        turning = not entered
+        for _ in range(5000):
+            cmd = follow_step(x, y, yaw, start, goal, PARAMS, turning, None, False, exit_v, hand,
+                              ARC_SPIN_ABOVE_RAD if entered else SPIN_ABOVE_RAD)
+            if cmd.mode == "arrived":
+                break
+            modes.add(cmd.mode)
+            turning = turning and cmd.mode != "drive"
+            v = 0.5 * (cmd.left_m_s + cmd.right_m_s)
+            omega = (cmd.right_m_s - cmd.left_m_s) / PARAMS.track_m
+            speeds.append(v)
+            x += v * math.cos(yaw) * DT_S
+            y += v * math.sin(yaw) * DT_S
+            yaw = wrap_pi(yaw + omega * DT_S)
+            # Distance to the polyline a-b-c.
+            d1 = abs(y) if x <= b[0] else math.hypot(x - b[0], y - b[1])
+            ux, uy = math.cos(turn), math.sin(turn)
+            along = (x - b[0]) * ux + (y - b[1]) * uy
+            d2 = abs(-(x - b[0]) * uy + (y - b[1]) * ux) if along >= 0 else math.hypot(x - b[0], y - b[1])
+            worst_m = max(worst_m, min(d1, d2))
+        else:
+            raise AssertionError("the follower never arrived")
+    assert "turn" not in modes  # no spin in place at the waypoint
+    assert min(speeds[len(speeds) // 4: 3 * len(speeds) // 4]) > 0.5 * v_c  # it kept moving through
+    assert worst_m < 0.08
+    assert math.hypot(x - c[0], y - c[1]) < 0.05

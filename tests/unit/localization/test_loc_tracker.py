@@ -216,3 +216,19 @@ def test_sensor_prior_is_the_tracked_sensor_pose_with_its_sigma() -> None:
     # Dead reckoning over 2 m: centimetres of position sigma, the larger principal one.
     assert prior.sigma_m == pytest.approx(math.sqrt(np.linalg.eigvalsh(pose.cov[:2, :2]).max()), rel=0.2)
     assert 0.03 < prior.sigma_m < 0.3
+
+
+def test_a_delayed_fix_is_taken_against_the_pose_at_its_scan_time() -> None:
+    """A fix from a scan taken on the move measures where the body WAS: its innovation is against
+    the tracked pose at that time, and the same correction moves the pose now."""
+    st = initial_state(sensor_fix(2.0, 1.5, 0.0, sd_m=0.02), 0.0, CFG, F)
+    # The track believes the body was at x = 2.00 at the scan and is at 2.10 now (driven on);
+    # the scan says it was at 2.01.
+    now = replace(st, mean=np.array([2.10, 1.5, 0.0, 0.0]))
+    late, dec = update_fix(now, sensor_fix(2.01, 1.5, 0.0, sd_m=0.003), CFG, F, at=(2.0, 1.5, 0.0))
+    assert dec.accepted
+    gain = 0.02**2 / (0.02**2 + 0.003**2)
+    assert late.mean[0] == pytest.approx(2.10 + 0.01 * gain, abs=2e-4)
+    # Taken against the pose now instead, the same fix would pull the body 9 cm back and be gated.
+    wrong, dec_now = update_fix(now, sensor_fix(2.01, 1.5, 0.0, sd_m=0.003), CFG, F)
+    assert not dec_now.accepted or wrong.mean[0] < 2.03

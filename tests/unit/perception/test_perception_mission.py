@@ -27,7 +27,7 @@ from marted.bench.perception_scenes import (
 from marted.config import Config
 from marted.perception.detect import detect_sweep
 from marted.perception.grid import arena_grid, mark_detection
-from marted.primitives import SWEEP_TAIL_SCANS
+from marted.sweeps import SWEEP_TAIL_SCANS
 
 SEEDS = (2, 4, 13, 51, 59, 60, 69, 104)
 
