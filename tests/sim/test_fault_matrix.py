@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import pytest
@@ -59,6 +60,7 @@ class Watch:
     motion: list[tuple[float, float]] = field(default_factory=list)  # (t, |v| + |omega| * half track)
     commands: list[tuple[float, float, float]] = field(default_factory=list)
     states: list[tuple[float, str]] = field(default_factory=list)  # every state change, on the daemon's clock
+    on_enter: dict[str, Callable[[], None]] = field(default_factory=dict)  # run once as a state is entered
     ended_by_estop: bool = False
     operator: str = ""
 
@@ -70,6 +72,9 @@ def _log(d: Daemon, rig: SimRig, watch: Watch) -> None:
     def state(name: str, detail: str = "") -> None:
         watch.states.append((d.clock.now_s(), name))
         set_state(name, detail)
+        action = watch.on_enter.pop(name, None)
+        if action is not None:  # at the state's entry: a recovery may take only milliseconds now
+            action()
 
     d.primitives.set_state = state  # type: ignore[method-assign]
     _log_commands(rig, watch)
@@ -148,9 +153,12 @@ def _case(state: str, kinds: tuple[str, ...], mission: dict[str, float] | None =
         await _enter(d, state, watch, rig)
         _inject(d, rig, kinds[0], watch, length_s)
         if len(kinds) > 1:
-            # The second fault while the mission recovers from the first.
-            await _enter(d, "recover", watch, rig)
-            _inject(d, rig, kinds[1], watch)
+            # The second fault while the mission recovers from the first: injected as the
+            # recovery starts (a rover already at rest relocalizes in one scan period).
+            watch.on_enter["recover"] = lambda: _inject(d, rig, kinds[1], watch)
+            while "recover" in watch.on_enter:
+                await asyncio.sleep(0.005)
+                _sample(d, rig, watch)
         await _recovered(d, rig, watch, expect_stop=any(EXPECTED_FAULT.get(k, "x") is not None for k in kinds))
         await _run_on(d, rig, watch, RUN_ON_S)
         watch.ended_by_estop = True
