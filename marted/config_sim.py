@@ -76,6 +76,10 @@ class SimLidarConfig(Section):
     intensity_noise: Annotated[float, Field(ge=0, le=0.5)] = 0.05
     regolith_reflectance: Annotated[float, Field(gt=0, le=1)] = 0.3
     structure_reflectance: Annotated[float, Field(gt=0, le=1)] = 0.6
+    # A scan takes time: each step is cast from the sensor pose at its own time (step 0 at the
+    # stamp, 25 ms a turn) and the scan is delivered once its last step is measured. Off: the
+    # whole scan from the pose at its stamp, delivered at the stamp.
+    scan_motion: bool = True
 
     @model_validator(mode="after")
     def _range_ordered(self) -> SimLidarConfig:

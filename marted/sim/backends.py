@@ -6,8 +6,10 @@ the registry's ``sim`` family builds its own, the simulation harness passes the 
 Time comes from the injected clock (readers sleep to the next sample or scan), so on
 :class:`marted.clock.VirtualTimeLoop` a 10-minute mission runs in seconds. The IMU gives a
 sample every 16 ms, none dropped; the servos follow the slew model and report no position; the
-LIDAR a scan every 25 ms on the grid ``k * 25 ms``, cast from the sensor pose at its time stamp,
-gimbal angles filled in (a late reader gets the newest scan due); the drive the motor-controller
+LIDAR a scan every 25 ms stamped on the grid ``k * 25 ms`` (step 0's time), each step cast from
+the sensor pose at its own time and the scan delivered once its last step is measured
+(``sim.lidar.scan_motion``; off: one pose at the stamp, delivered then), gimbal angles at the
+stamp filled in (a late reader gets the newest scan due); the drive the motor-controller
 model with its deadman. Faults (``sim.faults``) are clean on/off windows: detach, silence, stuck
 or garbage as :mod:`marted.sim.rig` schedules them. No USB, Ethernet or CAN framing here: the
 real transports have their own emulators in ``marted.drivers``.
@@ -125,6 +127,7 @@ class SimLidar:
         self.first_step = config.lidar.first_step
         self.last_step = config.lidar.last_step
         self._lidar_cfg = config.sim.lidar
+        self._motion = config.sim.lidar.scan_motion
         # What the stream asks for (lidar.stream_command): ME/NE intensities, ND/NE every echo.
         self._stream = config.lidar.stream_command
         self._silence_s = config.lidar.silence_timeout_ms * 1e-3
@@ -171,14 +174,30 @@ class SimLidar:
                 await sleep_until(self.clock, t_k)
                 if fault.active(self.clock.now_s()):
                     continue
+            if self._motion:
+                from marted.sim.lidar_model import step_times_s
+
+                gimbal_start = rig.servos.angles_at(t_k)
+                t_times = step_times_s(t_k, self.first_step, self.last_step, _SCAN_PERIOD_S)
+                await sleep_until(self.clock, float(t_times[-1]))
+                if fault.active(self.clock.now_s()):
+                    continue
             if self.scans:
                 self.skipped += k - self._next_k
             self._next_k = k + 1
             if rig.lidar_garbage.active(t_k):
                 raise DeviceError("sim lidar", f"malformed scan at {t_k:.3f} s: checksum mismatch")
             break
-        R, p = rig.sensor_pose_at(t_k)
-        g_roll, g_pitch = rig.servos.angles_at(t_k)
+        if self._motion:
+            # The servos' closed form holds from their latest command on: between the scan's first
+            # and last step the angles are taken as linear.
+            g_roll, g_pitch = gimbal_start
+            end_roll, end_pitch = rig.servos.angles_at(float(t_times[-1]))
+            f = (t_times - t_times[0]) / max(float(t_times[-1] - t_times[0]), 1e-12)
+            R, p = rig.sensor_poses_at(t_times, g_roll + f * (end_roll - g_roll), g_pitch + f * (end_pitch - g_pitch))
+        else:
+            R, p = rig.sensor_pose_at(t_k)
+            g_roll, g_pitch = rig.servos.angles_at(t_k)
         loop = asyncio.get_running_loop()
         if isinstance(loop, VirtualTimeLoop):
             ranges, codes, extra = self._measure(R, p, t_k)

@@ -10,8 +10,14 @@ nothing within ``max_range_m`` NO_OBJECT; ``dust_dropout`` is the older independ
 (lost beams, some short spurious returns). :func:`simulate_echo_scan` adds what the EW variant
 reports: intensity ``I1 * rho * cos(incidence) / max(r, r_near)^2`` (Lambertian, regolith or
 structure reflectance, relative noise) and up to 3 echoes a step, nearest first, with the dust
-of :mod:`marted.sim.dust` (an early weak echo; a surface dimmed or lost behind it). Fidelity:
-instantaneous sweep; no beam divergence, mixed pixels, range bias or sunlight.
+of :mod:`marted.sim.dust` (an early weak echo; a surface dimmed or lost behind it).
+
+A scan takes time (SCIP 2.0, C-42-03320B: the head turns anti-clockwise seen from above, step 0
+is measured first, the time stamp is the timer at step 0): step ``i`` is measured at
+``t_stamp + i * scan_period / 1440`` (:func:`step_times_s`). Every function taking a pose also
+takes one per step, ``R`` (N x 3 x 3) and ``p`` (N x 3), so each beam leaves from where the sensor
+was at its own time. Fidelity: no beam divergence, mixed pixels, range bias or sunlight; dust is
+cast from the scan's mean sensor position.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ N_STEPS = 1081
 FRONT_STEP = 540
 STEPS_PER_REV = 1440
 ANGLE_INCREMENT_RAD = 2.0 * math.pi / STEPS_PER_REV
+SCAN_PERIOD_S = 0.025
 # Cast a little past the maximum range so noise can push a far return over the limit.
 _CAST_MARGIN_M = 1.0
 MAX_ECHOES = 3
@@ -52,17 +59,36 @@ def step_angles_rad(first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatA
     return np.asarray((steps - FRONT_STEP) * ANGLE_INCREMENT_RAD, dtype=np.float64)
 
 
+def step_times_s(t_stamp_s: float, first_step: int = 0, last_step: int = N_STEPS - 1,
+                 scan_period_s: float = SCAN_PERIOD_S) -> FloatArray:
+    """When steps ``first_step..last_step`` are measured: ``t_stamp_s`` is step 0's time and the
+    head turns once per ``scan_period_s`` over ``STEPS_PER_REV`` steps (a partial scan keeps the
+    step-0 stamp)."""
+    _check_steps(first_step, last_step)
+    if not (math.isfinite(t_stamp_s) and scan_period_s > 0.0):
+        raise ValueError(f"step times need a finite stamp and a positive period (got {t_stamp_s}, {scan_period_s})")
+    steps = np.arange(first_step, last_step + 1, dtype=np.float64)
+    return np.asarray(t_stamp_s + steps * (scan_period_s / STEPS_PER_REV), dtype=np.float64)
+
+
 def _check_steps(first_step: int, last_step: int) -> None:
     if not (0 <= first_step <= last_step <= N_STEPS - 1):
         raise ValueError(f"steps must satisfy 0 <= first_step <= last_step <= {N_STEPS - 1} "
                          f"(got {first_step}, {last_step})")
 
 
-def _check_pose(R: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray]:
+def _check_pose(R: FloatArray, p: FloatArray, n: int | None = None) -> tuple[FloatArray, FloatArray]:
+    """One pose (3 x 3, 3) or one per step (n x 3 x 3, n x 3)."""
     Ra = np.asarray(R, dtype=np.float64)
-    pa = np.asarray(p, dtype=np.float64).reshape(-1)
-    if Ra.shape != (3, 3) or pa.shape != (3,):
-        raise ValueError(f"sensor pose needs R of shape (3, 3) and p of shape (3,) (got {Ra.shape}, {pa.shape})")
+    pa = np.asarray(p, dtype=np.float64)
+    if Ra.ndim == 3:
+        if Ra.shape[1:] != (3, 3) or pa.shape != (Ra.shape[0], 3) or (n is not None and Ra.shape[0] != n):
+            raise ValueError(f"per-step sensor poses need R of shape ({n}, 3, 3) and p of shape ({n}, 3) "
+                             f"(got {Ra.shape}, {pa.shape})")
+    else:
+        pa = pa.reshape(-1)
+        if Ra.shape != (3, 3) or pa.shape != (3,):
+            raise ValueError(f"sensor pose needs R of shape (3, 3) and p of shape (3,) (got {Ra.shape}, {pa.shape})")
     if not (np.all(np.isfinite(Ra)) and np.all(np.isfinite(pa))):
         raise ValueError("sensor pose holds non-finite values")
     return Ra, pa
@@ -79,17 +105,51 @@ def sensor_pose(x_m: float, y_m: float, z_m: float, roll_rad: float, pitch_rad: 
                             rover.lidar_forward_m, rover.lidar_height_m)
 
 
+def sensor_poses(x_m: FloatArray, y_m: FloatArray, z_m: FloatArray, roll_rad: FloatArray, pitch_rad: FloatArray,
+                 yaw_rad: FloatArray, gimbal_roll_rad: FloatArray, gimbal_pitch_rad: FloatArray,
+                 rover: RoverConfig) -> tuple[FloatArray, FloatArray]:
+    """:func:`sensor_pose` for N poses at once: ``R`` (N x 3 x 3) and ``p`` (N x 3)."""
+    cols = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64).reshape(-1) for v in
+                                 (x_m, y_m, z_m, roll_rad, pitch_rad, yaw_rad, gimbal_roll_rad, gimbal_pitch_rad)))
+    if not all(np.isfinite(c).all() for c in cols):
+        raise ValueError("sensor_poses needs finite poses and gimbal angles")
+    x, y, z, roll, pitch, yaw, g_roll, g_pitch = cols
+    R_body = _rz(yaw) @ _ry(pitch) @ _rx(roll)
+    mount = np.array([rover.lidar_forward_m, 0.0, rover.lidar_height_m])
+    p = np.stack([x, y, z], axis=1) + R_body @ mount
+    return np.asarray(R_body @ _rx(g_roll) @ _ry(g_pitch)), np.asarray(p)
+
+
+def _rx(a: FloatArray) -> FloatArray:
+    c, s, o, i = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
+    return np.stack([np.stack([i, o, o], -1), np.stack([o, c, -s], -1), np.stack([o, s, c], -1)], -2)
+
+
+def _ry(a: FloatArray) -> FloatArray:
+    c, s, o, i = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
+    return np.stack([np.stack([c, o, s], -1), np.stack([o, i, o], -1), np.stack([-s, o, c], -1)], -2)
+
+
+def _rz(a: FloatArray) -> FloatArray:
+    c, s, o, i = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
+    return np.stack([np.stack([c, -s, o], -1), np.stack([s, c, o], -1), np.stack([o, o, i], -1)], -2)
+
+
 def beam_dirs(R: FloatArray, first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatArray:
-    """Unit beam directions in the arena frame (N x 3): ``R @ (cos a, sin a, 0)``."""
+    """Unit beam directions in the arena frame (N x 3): ``R @ (cos a, sin a, 0)``, with one ``R``
+    for the scan (3 x 3) or one per step (N x 3 x 3)."""
     a = step_angles_rad(first_step, last_step)
     local = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
-    return np.asarray(local @ np.asarray(R, dtype=np.float64).T)
+    Ra = np.asarray(R, dtype=np.float64)
+    if Ra.ndim == 3:
+        return np.asarray(np.einsum("nab,nb->na", Ra, local))
+    return np.asarray(local @ Ra.T)
 
 
 def true_ranges(world: World, R: FloatArray, p: FloatArray, lidar: SimLidarConfig,
                 first_step: int = 0, last_step: int = N_STEPS - 1) -> FloatArray:
     """Noise-free distance of every beam to the first surface, ``inf`` beyond the cast limit."""
-    Ra, pa = _check_pose(R, p)
+    Ra, pa = _check_pose(R, p, last_step - first_step + 1)
     return world.scene.cast(pa, beam_dirs(Ra, first_step, last_step), lidar.max_range_m + _CAST_MARGIN_M)
 
 
@@ -116,7 +176,7 @@ def apply_sensor_model(t_true_m: FloatArray, rng: np.random.Generator,
 
 def simulate_scan(world: World, R: FloatArray, p: FloatArray, rng: np.random.Generator, lidar: SimLidarConfig,
                   first_step: int = 0, last_step: int = N_STEPS - 1) -> tuple[FloatArray, UInt8Array]:
-    """One scan of steps ``first_step..last_step`` from sensor pose (R, p)."""
+    """One scan of steps ``first_step..last_step`` from sensor pose (R, p), or one pose per step."""
     return apply_sensor_model(true_ranges(world, R, p, lidar, first_step, last_step), rng, lidar)
 
 
@@ -145,8 +205,9 @@ def simulate_echo_scan(world: World, R: FloatArray, p: FloatArray, rng: np.rando
                        first_step: int = 0, last_step: int = N_STEPS - 1, *, dust: DustField | None = None,
                        t_s: float = 0.0, aux_rng: np.random.Generator | None = None) -> EchoScanSim:
     """One multi-echo scan with intensities. ``rng`` draws exactly what :func:`simulate_scan` does
-    (the same surface ranges for a seed); intensity noise and dust come from ``aux_rng``/``dust``."""
-    Ra, pa = _check_pose(R, p)
+    (the same surface ranges for a seed); intensity noise and dust come from ``aux_rng``/``dust``.
+    (R, p) is the sensor pose, or one per step."""
+    Ra, pa = _check_pose(R, p, last_step - first_step + 1)
     dirs = beam_dirs(Ra, first_step, last_step)
     scene = world.scene
     t_true = scene.cast(pa, dirs, lidar.max_range_m + _CAST_MARGIN_M)
@@ -161,7 +222,8 @@ def simulate_echo_scan(world: World, R: FloatArray, p: FloatArray, rng: np.rando
     dust_r = np.full(n, np.nan)
     dust_i = np.zeros(n)
     if dust is not None:
-        beams = dust.beams(pa, dirs, np.minimum(t_true, lidar.max_range_m), t_s)
+        origin = pa if pa.ndim == 1 else pa.mean(axis=0)  # the sensor moves millimetres over a scan
+        beams = dust.beams(origin, dirs, np.minimum(t_true, lidar.max_range_m), t_s)
         transmission = np.exp(-2.0 * beams.tau_surface)
         strength = strength * transmission
         lost = surface_ok & (transmission < dust.cfg.min_transmission)
@@ -195,14 +257,16 @@ def simulate_echo_scan(world: World, R: FloatArray, p: FloatArray, rng: np.rando
 
 
 def scan_points(ranges_m: FloatArray, R: FloatArray, p: FloatArray, first_step: int = 0) -> FloatArray:
-    """Arena-frame points (N x 3) of the finite ranges of a scan starting at ``first_step``."""
-    Ra, pa = _check_pose(R, p)
+    """Arena-frame points (N x 3) of the finite ranges of a scan starting at ``first_step``
+    (one sensor pose, or one per step)."""
     r = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
+    Ra, pa = _check_pose(R, p, r.size)
     if r.size == 0:
         return np.zeros((0, 3))
     dirs = beam_dirs(Ra, first_step, first_step + r.size - 1)
     ok = np.isfinite(r)
-    return np.asarray(pa + dirs[ok] * r[ok, None])
+    origin = pa if pa.ndim == 1 else pa[ok]
+    return np.asarray(origin + dirs[ok] * r[ok, None])
 
 
 def simulate_sweep(world: World, x_m: float, y_m: float, yaw_rad: float, pitches_rad: Sequence[float],

@@ -9,7 +9,9 @@ the simulation is deterministic for a given seed and command history.
 
 While the IMU streams, the rig produces its samples as physics passes their times (every
 ``imu.data_interval_ms`` on the grid ``k * interval``) into a queue, so a slow reader gets every
-sample in order. Faults from ``sim.faults`` are time windows on the same clock.
+sample in order. Faults from ``sim.faults`` are time windows on the same clock. The last
+``POSE_HISTORY_S`` of physics states are kept, so the sensor pose of a scan's every step can be
+asked for once the scan is over (:meth:`SimRig.sensor_poses_at`).
 
 The model in full, with what it leaves out: ``docs/simulator.md``.
 """
@@ -38,6 +40,8 @@ FloatArray = npt.NDArray[np.float64]
 # and counted.
 IMU_QUEUE_MAX = 1 << 16
 _EPS_S = 1e-9
+# Physics states kept for poses in the past (a scan's steps, a fix scored at its scan's time).
+POSE_HISTORY_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +137,8 @@ class SimRig:
         self._n = 0
         self._prev_state = self.rover.state
         self._pre_silence_state = self.rover.state
+        self._recent: deque[RoverState] = deque([self.rover.state],
+                                                maxlen=max(4, math.ceil(POSE_HISTORY_S / self.step_s) + 2))
         # IMU streaming state.
         self.imu_interval_s = config.imu.data_interval_ms * 1e-3
         self._imu_on = False
@@ -173,6 +179,7 @@ class SimRig:
         self._prev_state = self.rover.state
         events = self.rover.step(self.step_s, target.left_m_s, target.right_m_s, target.decel_m_s2, t_end_s=t_b)
         self._n += 1
+        self._recent.append(self.rover.state)
         self.collisions.extend(events)
         if self.can_down(t_b - 2.0 * _EPS_S) is None:
             # The last odometry frame that gets out before a CAN fault (silence, stuck, bus-off).
@@ -293,9 +300,13 @@ class SimRig:
         return self.rover.state
 
     def pose_at(self, t_s: float) -> tuple[float, float, float, float, float, float]:
-        """(x, y, z, roll, pitch, yaw) at ``t_s``, interpolated within the current physics step."""
+        """(x, y, z, roll, pitch, yaw) at ``t_s``, interpolated between the physics states about it
+        (within the last ``POSE_HISTORY_S``; earlier times get the oldest state kept)."""
         self.advance_to(t_s)
         a, b = self._prev_state, self.rover.state
+        if t_s < a.t_s - _EPS_S:
+            row = self.poses_at(np.array([t_s]))[0]
+            return (float(row[0]), float(row[1]), float(row[2]), float(row[3]), float(row[4]), float(row[5]))
         span = b.t_s - a.t_s
         f = 1.0 if span <= 0.0 else min(1.0, max(0.0, (t_s - a.t_s) / span))
         dyaw = (b.yaw_rad - a.yaw_rad + math.pi) % (2.0 * math.pi) - math.pi
@@ -310,6 +321,38 @@ class SimRig:
         x, y, z, roll, pitch, yaw = self.pose_at(t_s)
         g_roll, g_pitch = self.servos.angles_at(t_s)
         return sensor_pose(x, y, z, roll, pitch, yaw, g_roll, g_pitch, self.config.rover)
+
+    def poses_at(self, times_s: FloatArray) -> FloatArray:
+        """Rows (x, y, z, roll, pitch, yaw) at each of ``times_s`` (N), linear between the physics
+        states about each time, as :meth:`pose_at` is."""
+        t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        if not np.isfinite(t).all():
+            raise ValueError("poses_at needs finite times")
+        if t.size:
+            self.advance_to(float(t.max()))
+        lo = float(t.min()) if t.size else self.physics_t_s
+        states: list[RoverState] = []
+        for s in reversed(self._recent):
+            states.append(s)
+            if s.t_s <= lo:
+                break
+        states.reverse()
+        ts = np.array([s.t_s for s in states])
+        cols = [np.array([getattr(s, k) for s in states]) for k in ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad")]
+        yaw = np.unwrap(np.array([s.yaw_rad for s in states]))
+        out = np.stack([np.interp(t, ts, c) for c in (*cols, yaw)], axis=1)
+        out[:, 5] = (out[:, 5] + math.pi) % (2.0 * math.pi) - math.pi
+        return out
+
+    def sensor_poses_at(self, times_s: FloatArray, gimbal_roll_rad: FloatArray,
+                        gimbal_pitch_rad: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """LIDAR poses at each of ``times_s`` (N x 3 x 3, N x 3) with the given gimbal angles (N or
+        one), for a scan whose steps are measured one after another."""
+        from marted.sim.lidar_model import sensor_poses
+
+        q = self.poses_at(times_s)
+        return sensor_poses(q[:, 0], q[:, 1], q[:, 2], q[:, 3], q[:, 4], q[:, 5], gimbal_roll_rad,
+                            gimbal_pitch_rad, self.config.rover)
 
     def sensor_pose_now(self) -> tuple[FloatArray, FloatArray]:
         return self.sensor_pose_at(self.clock.now_s())
