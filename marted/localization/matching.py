@@ -31,6 +31,7 @@ from marted.localization.consistency import (
     PAST_CORNER_COST,
     screen,
 )
+from marted.localization.deskew import BodyMotion, deskew_scan
 from marted.localization.lines import compact_points, extract_line_table
 from marted.localization.proposals import propose
 from marted.localization.refine import refine_candidates
@@ -50,7 +51,7 @@ from marted.localization.table import (
 )
 from marted.messages import FloatArray, LidarScan
 
-__all__ = ["Candidate", "Fix", "Localizer", "PosePrior", "match_table"]
+__all__ = ["BodyMotion", "Candidate", "Fix", "Localizer", "PosePrior", "match_table"]
 
 _OUTSIDE_M = 0.05  # allowance for the rover's footprint (a corner at a wall) and the noise
 # Consistency: 1 while contradicted returns stay below _CONFLICT_OK of the scan, 0 at _CONFLICT_MAX.
@@ -113,18 +114,25 @@ class Localizer:
                                   dtype=np.float64).reshape(-1, 3)
 
     def fix_scan(self, scan: LidarScan, *, initial: bool = False, yaw_hint_rad: float | None = None,
-                 prior: PosePrior | None = None) -> Fix:
-        """Localize a :class:`LidarScan` (returns whose code is not VALID are ignored)."""
+                 prior: PosePrior | None = None, motion: BodyMotion | None = None) -> Fix:
+        """Localize a :class:`LidarScan` (returns whose code is not VALID are ignored). With the
+        body's ``motion`` during the scan it is deskewed first (:mod:`marted.localization.deskew`):
+        the fix is the sensor pose at the scan's stamp."""
         ranges = np.asarray(scan.ranges_m, dtype=np.float64)
         codes = np.asarray(scan.codes)
         if ranges.ndim != 1 or codes.shape != ranges.shape:
             return Fix.failed(f"wrong length: {ranges.shape} ranges but {codes.shape} codes")
         ranges = np.where(codes == 0, ranges, np.nan)
-        return self.fix(scan.angles_rad, ranges, initial=initial, yaw_hint_rad=yaw_hint_rad, prior=prior)
+        angles = scan.angles_rad
+        if motion is not None:
+            angles, ranges = deskew_scan(scan, motion, self.lidar_forward_m)
+        return self.fix(angles, ranges, initial=initial, yaw_hint_rad=yaw_hint_rad, prior=prior)
 
-    def fix_tracked(self, scan: LidarScan, yaw_hint_rad: float | None, prior: PosePrior | None) -> Fix:
-        """A fix for a tracked rover, with the tracker's yaw hint and prior (see :meth:`fix`)."""
-        return self.fix_scan(scan, yaw_hint_rad=yaw_hint_rad, prior=prior)
+    def fix_tracked(self, scan: LidarScan, yaw_hint_rad: float | None, prior: PosePrior | None,
+                    motion: BodyMotion | None = None) -> Fix:
+        """A fix for a tracked rover, with the tracker's yaw hint and prior (see :meth:`fix`),
+        deskewed with ``motion`` when given (see :meth:`fix_scan`)."""
+        return self.fix_scan(scan, yaw_hint_rad=yaw_hint_rad, prior=prior, motion=motion)
 
     def fix(self, angles_rad: npt.ArrayLike, ranges_m: npt.ArrayLike, *, initial: bool = False,
             yaw_hint_rad: float | None = None, prior: PosePrior | None = None) -> Fix:
