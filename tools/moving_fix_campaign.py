@@ -4,14 +4,15 @@
 
 Mission simulator: each seed generates the world of ``configs/sim.toml`` (undulated floor, rocks,
 craters); per area (start zone, obstacle field, mining area) ``--poses`` body poses at any
-heading. For each motion case (a) 0.40 m/s straight, (b) 45 deg/s in place, (c) 0.40 m/s and
-20 deg/s, (d) still, the rig's physics drives the wheels for 0.75 s, then one scan is rendered
-step by step from the rig's own poses (``SimRig.sensor_poses_at``, stamp at step 0) with the
-UTM-30LX model. The fix (``Localizer.fix_tracked``) takes a prior and yaw hint drawn about the
-true sensor pose with the tracker's sigma floors (30 mm, 0.5 deg), as the daemon does, and the
-motion the daemon knows: mean wheel speed (odometry, slip included) and the true yaw rate plus
-gyro noise. Errors against the true sensor pose at the stamp. The wheel limit is raised to
-0.5 m/s so case (c) can carry 0.40 m/s forward while turning. ``--independent`` scans of
+heading, clear of rocks and craters. For each motion case (a) 0.40 m/s straight, (b) 45 deg/s
+in place, (c) 0.40 m/s and 20 deg/s, (d) still, the rig's physics drives the wheels for 0.75 s,
+then one scan is rendered step by step from the rig's own poses (``SimRig.sensor_poses_at``,
+stamp at step 0), the gimbal levelling the scan plane, with the UTM-30LX model. The fix
+(``Localizer.fix_tracked``) takes a prior and yaw hint drawn about the true sensor pose with
+the tracker's sigma floors (30 mm, 0.5 deg), as the daemon does, and the motion the daemon
+knows: mean wheel speed (odometry, slip included), true yaw rate plus gyro noise. Errors are
+against the true sensor pose at the stamp. The wheel limit is raised to 0.5 m/s so case (c)
+carries 0.40 m/s forward while turning. ``--independent`` scans of
 ``tools/independent_scans.py`` get the same motion in 16-step blocks (0.3 ms, 0.1 mm apart).
 """
 
@@ -59,17 +60,24 @@ def mission_config(seed: int) -> Config:
     return load(ROOT / "configs" / "sim.toml").with_updates(sim={"seed": seed}, rover={"max_speed_m_s": 0.5})
 
 
-def area_poses(config: Config, rng: np.random.Generator, n: int) -> list[tuple[str, float, float, float]]:
-    """``n`` body poses (area, x_m, y_m, yaw_rad) in each area, the footprint clear of the walls."""
+def area_poses(config: Config, world: World, rng: np.random.Generator,
+               n: int) -> list[tuple[str, float, float, float]]:
+    """``n`` body poses (area, x_m, y_m, yaw_rad) in each area, the footprint clear of the walls,
+    and of rocks and craters (the planner drives around them)."""
     a = config.arena
     margin = 0.5 * math.hypot(config.rover.length_m, config.rover.width_m) + 0.1
     areas = {"start": (margin, a.start_zone_end_m), "obstacles": (a.start_zone_end_m, a.obstacle_zone_end_m),
              "mining": (a.obstacle_zone_end_m, a.length_m - margin)}
-    out = []
+    hazards = [(h.x_m, h.y_m, 0.5 * h.diameter_m) for h in (*world.rocks, *world.craters)]
+    out: list[tuple[str, float, float, float]] = []
     for name, (lo, hi) in areas.items():
-        for _ in range(n):
-            out.append((name, float(rng.uniform(max(lo, margin), hi)), float(rng.uniform(margin, a.width_m - margin)),
-                        float(rng.uniform(-math.pi, math.pi))))
+        placed = 0
+        while placed < n:
+            x, y = float(rng.uniform(max(lo, margin), hi)), float(rng.uniform(margin, a.width_m - margin))
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            if all(math.hypot(x - hx, y - hy) > r + margin for hx, hy, r in hazards):
+                out.append((name, x, y, yaw))
+                placed += 1
     return out
 
 
@@ -87,7 +95,10 @@ def moving_scan(config: Config, world: World, pose: tuple[float, float, float], 
         t += COMMAND_EVERY_S
     t_s = SETTLE_S
     times = step_times_s(t_s)
-    R, p = rig.sensor_poses_at(times, 0.0, 0.0)
+    # The gimbal holds the scan plane level against the body's attitude at the stamp (the mount
+    # is Rx(roll) Ry(pitch) on the body's Rz Ry Rx); the servos cannot follow within a scan.
+    _, _, _, roll, pitch, _ = rig.pose_at(t_s)
+    R, p = rig.sensor_poses_at(times, -roll, -pitch)
     if rig.collisions:
         return None
     ranges, codes = simulate_scan(world, R, p, rng, cfg.sim.lidar)
@@ -154,7 +165,7 @@ def mission_campaign(seeds: range, poses: int) -> dict[str, Any]:
             loc = Localizer(config.rover, config.arena, config.localization)
         world = World.generate(config, seed)
         rng = np.random.default_rng(seed)
-        for area, x, y, yaw in area_poses(config, rng, poses):
+        for area, x, y, yaw in area_poses(config, world, rng, poses):
             for case, (v, w) in CASES.items():
                 got = moving_scan(config, world, (x, y, yaw), v, w, rng)
                 if got is None:
