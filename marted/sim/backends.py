@@ -24,7 +24,7 @@ from typing import Any
 from marted.clock import Clock, VirtualTimeLoop, sleep_until
 from marted.config import Config
 from marted.errors import DeviceDetached, DeviceError, DeviceTimeout
-from marted.geometry import LIDAR_FRONT_STEP, LIDAR_STEP_RAD
+from marted.geometry import LIDAR_FRONT_STEP, LIDAR_STEP_RAD, LIDAR_STEPS_PER_REV
 from marted.hal import Factory
 from marted.messages import DriveCommand, GimbalState, ImuSample, LidarScan, WheelOdometry
 from marted.sim.rig import SimRig
@@ -32,6 +32,7 @@ from marted.sim.rig import SimRig
 _SCAN_PERIOD_S = 0.025
 _STEP_RAD = LIDAR_STEP_RAD
 _FRONT_STEP = LIDAR_FRONT_STEP
+_STEPS_PER_REV = LIDAR_STEPS_PER_REV
 
 
 class SimImu:
@@ -175,11 +176,9 @@ class SimLidar:
                 if fault.active(self.clock.now_s()):
                     continue
             if self._motion:
-                from marted.sim.lidar_model import step_times_s
-
+                # The sensor sends a scan once its last step is measured (step 0 at the stamp).
                 gimbal_start = rig.servos.angles_at(t_k)
-                t_times = step_times_s(t_k, self.first_step, self.last_step, _SCAN_PERIOD_S)
-                await sleep_until(self.clock, float(t_times[-1]))
+                await sleep_until(self.clock, t_k + self.last_step * _SCAN_PERIOD_S / _STEPS_PER_REV)
                 if fault.active(self.clock.now_s()):
                     continue
             if self.scans:
@@ -189,12 +188,8 @@ class SimLidar:
                 raise DeviceError("sim lidar", f"malformed scan at {t_k:.3f} s: checksum mismatch")
             break
         if self._motion:
-            # The servos' closed form holds from their latest command on: between the scan's first
-            # and last step the angles are taken as linear.
             g_roll, g_pitch = gimbal_start
-            end_roll, end_pitch = rig.servos.angles_at(float(t_times[-1]))
-            f = (t_times - t_times[0]) / max(float(t_times[-1] - t_times[0]), 1e-12)
-            R, p = rig.sensor_poses_at(t_times, g_roll + f * (end_roll - g_roll), g_pitch + f * (end_pitch - g_pitch))
+            R, p = rig.scan_sensor_poses(t_k, self.first_step, self.last_step, gimbal_start, _SCAN_PERIOD_S)
         else:
             R, p = rig.sensor_pose_at(t_k)
             g_roll, g_pitch = rig.servos.angles_at(t_k)

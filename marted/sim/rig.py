@@ -354,5 +354,20 @@ class SimRig:
         return sensor_poses(q[:, 0], q[:, 1], q[:, 2], q[:, 3], q[:, 4], q[:, 5], gimbal_roll_rad,
                             gimbal_pitch_rad, self.config.rover)
 
+    def scan_sensor_poses(self, t_stamp_s: float, first_step: int, last_step: int,
+                          gimbal_at_stamp: tuple[float, float],
+                          scan_period_s: float = 0.025) -> tuple[FloatArray, FloatArray]:
+        """Per-step LIDAR poses of a scan stamped ``t_stamp_s`` (step 0's time), asked for once its
+        last step is measured. ``gimbal_at_stamp`` are the servo angles read at the stamp: the
+        servos' closed form holds only from their latest command on, so between the stamp and
+        the last step the angles are taken as linear."""
+        from marted.sim.lidar_model import step_times_s
+
+        times = step_times_s(t_stamp_s, first_step, last_step, scan_period_s)
+        g0 = np.asarray(gimbal_at_stamp, dtype=np.float64)
+        g1 = np.asarray(self.servos.angles_at(float(times[-1])), dtype=np.float64)
+        f = (times - t_stamp_s) / max(float(times[-1]) - t_stamp_s, 1e-12)
+        return self.sensor_poses_at(times, g0[0] + f * (g1[0] - g0[0]), g0[1] + f * (g1[1] - g0[1]))
+
     def sensor_pose_now(self) -> tuple[FloatArray, FloatArray]:
         return self.sensor_pose_at(self.clock.now_s())

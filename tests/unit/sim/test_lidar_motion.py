@@ -157,3 +157,32 @@ def test_scan_motion_off_casts_the_whole_scan_from_the_stamp_and_delivers_at_it(
     truth, _ = simulate_scan(rig.world, R, p, np.random.default_rng(0), cfg.sim.lidar)
     ok = np.isfinite(truth)
     assert np.max(np.abs(scan.ranges_m[ok] - truth[ok])) < 1e-9  # type: ignore[attr-defined]
+
+
+def test_a_scan_during_a_gimbal_slew_has_each_step_at_the_servos_angle_at_its_time() -> None:
+    cfg = Config().with_updates(sim={"start": {"x_m": 2.0, "y_m": 1.89, "yaw_deg": 0.0},
+                                     "lidar": {"range_noise_m": 0.0}})
+
+    async def main() -> tuple[object, SimRig]:
+        clock = LoopClock(asyncio.get_running_loop())
+        rig = SimRig.from_config(cfg, clock, World.flat(cfg))
+        dev = hal.open_devices(cfg, clock, {"sim": factories(rig)})
+        for d in (dev.imu, dev.gimbal, dev.lidar, dev.drive):
+            await d.start()
+        await asyncio.sleep(0.05)
+        await dev.gimbal.set_target(0.0, math.radians(20.0))  # a 77 ms slew, beam tilting down
+        scan = await dev.lidar.scan()
+        for d in (dev.imu, dev.gimbal, dev.lidar, dev.drive):
+            await d.stop()
+        return scan, rig
+
+    scan, rig = run(main(), virtual=True)
+    t = step_times_s(scan.t_s)  # type: ignore[attr-defined]
+    pitch = np.array([rig.servos.pitch.angle_at(float(v)) for v in t])
+    assert pitch[-1] - pitch[0] > math.radians(3.0)  # the servo moved a lot within the scan
+    assert scan.gimbal_pitch_rad == pytest.approx(pitch[0], abs=1e-12)  # type: ignore[attr-defined]
+    R, p = rig.sensor_poses_at(t, 0.0, pitch)
+    truth, _ = simulate_scan(rig.world, R, p, np.random.default_rng(0), cfg.sim.lidar)
+    ok = np.isfinite(truth)
+    assert ok.sum() > 900
+    assert np.max(np.abs(scan.ranges_m[ok] - truth[ok])) < 1e-6  # type: ignore[attr-defined]
