@@ -1,6 +1,6 @@
 """Fix error on scans taken on the move (issue 20), with and without deskew.
 
-    .venv/bin/python tools/moving_fix_campaign.py [--seeds 200:220] [--poses 5] [--independent 100] [--json FILE]
+    .venv/bin/python tools/moving_fix_campaign.py [--seeds 200:250] [--poses 5] [--independent 300] [--json FILE]
 
 Mission simulator: each seed generates the world of ``configs/sim.toml`` (undulated floor, rocks,
 craters); per area (start zone, obstacle field, mining area) ``--poses`` body poses at any
@@ -14,6 +14,8 @@ knows: mean wheel speed (odometry, slip included), true yaw rate plus gyro noise
 against the true sensor pose at the stamp. The wheel limit is raised to 0.5 m/s so case (c)
 carries 0.40 m/s forward while turning. ``--independent`` scans of
 ``tools/independent_scans.py`` get the same motion in 16-step blocks (0.3 ms, 0.1 mm apart).
+Seeds 100-109 and 5900000-5900099 were looked at while building this; 200-249 and
+6000000-6000299 (the defaults) are held out.
 """
 
 from __future__ import annotations
@@ -246,9 +248,9 @@ def _seeds(text: str) -> range:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=_seeds, default=_seeds("200:220"), help="world seeds FIRST:END")
+    parser.add_argument("--seeds", type=_seeds, default=_seeds("200:250"), help="world seeds FIRST:END")
     parser.add_argument("--poses", type=int, default=5, help="poses per area and seed")
-    parser.add_argument("--independent", type=int, default=100, help="independent-generator scans per case (0: none)")
+    parser.add_argument("--independent", type=int, default=300, help="independent-generator scans per case (0: none)")
     parser.add_argument("--independent-seed", type=int, default=6000000)
     parser.add_argument("--json", metavar="FILE", help="also write the document here")
     args = parser.parse_args(argv)
