@@ -6,8 +6,10 @@ the registry's ``sim`` family builds its own, the simulation harness passes the 
 Time comes from the injected clock (readers sleep to the next sample or scan), so on
 :class:`marted.clock.VirtualTimeLoop` a 10-minute mission runs in seconds. The IMU gives a
 sample every 16 ms, none dropped; the servos follow the slew model and report no position; the
-LIDAR a scan every 25 ms on the grid ``k * 25 ms``, cast from the sensor pose at its time stamp,
-gimbal angles filled in (a late reader gets the newest scan due); the drive the motor-controller
+LIDAR a scan every 25 ms stamped on the grid ``k * 25 ms`` (step 0's time), each step cast from
+the sensor pose at its own time and the scan delivered once its last step is measured
+(``sim.lidar.scan_motion``; off: one pose at the stamp, delivered then), gimbal angles at the
+stamp filled in (a late reader gets the newest scan due); the drive the motor-controller
 model with its deadman. Faults (``sim.faults``) are clean on/off windows: detach, silence, stuck
 or garbage as :mod:`marted.sim.rig` schedules them. No USB, Ethernet or CAN framing here: the
 real transports have their own emulators in ``marted.drivers``.
@@ -22,7 +24,7 @@ from typing import Any
 from marted.clock import Clock, VirtualTimeLoop, sleep_until
 from marted.config import Config
 from marted.errors import DeviceDetached, DeviceError, DeviceTimeout
-from marted.geometry import LIDAR_FRONT_STEP, LIDAR_STEP_RAD
+from marted.geometry import LIDAR_FRONT_STEP, LIDAR_STEP_RAD, LIDAR_STEPS_PER_REV
 from marted.hal import Factory
 from marted.messages import DriveCommand, GimbalState, ImuSample, LidarScan, WheelOdometry
 from marted.sim.rig import SimRig
@@ -30,6 +32,7 @@ from marted.sim.rig import SimRig
 _SCAN_PERIOD_S = 0.025
 _STEP_RAD = LIDAR_STEP_RAD
 _FRONT_STEP = LIDAR_FRONT_STEP
+_STEPS_PER_REV = LIDAR_STEPS_PER_REV
 
 
 class SimImu:
@@ -125,6 +128,7 @@ class SimLidar:
         self.first_step = config.lidar.first_step
         self.last_step = config.lidar.last_step
         self._lidar_cfg = config.sim.lidar
+        self._motion = config.sim.lidar.scan_motion
         # What the stream asks for (lidar.stream_command): ME/NE intensities, ND/NE every echo.
         self._stream = config.lidar.stream_command
         self._silence_s = config.lidar.silence_timeout_ms * 1e-3
@@ -171,14 +175,24 @@ class SimLidar:
                 await sleep_until(self.clock, t_k)
                 if fault.active(self.clock.now_s()):
                     continue
+            if self._motion:
+                # The sensor sends a scan once its last step is measured (step 0 at the stamp).
+                gimbal_start = rig.servos.angles_at(t_k)
+                await sleep_until(self.clock, t_k + self.last_step * _SCAN_PERIOD_S / _STEPS_PER_REV)
+                if fault.active(self.clock.now_s()):
+                    continue
             if self.scans:
                 self.skipped += k - self._next_k
             self._next_k = k + 1
             if rig.lidar_garbage.active(t_k):
                 raise DeviceError("sim lidar", f"malformed scan at {t_k:.3f} s: checksum mismatch")
             break
-        R, p = rig.sensor_pose_at(t_k)
-        g_roll, g_pitch = rig.servos.angles_at(t_k)
+        if self._motion:
+            g_roll, g_pitch = gimbal_start
+            R, p = rig.scan_sensor_poses(t_k, self.first_step, self.last_step, gimbal_start, _SCAN_PERIOD_S)
+        else:
+            R, p = rig.sensor_pose_at(t_k)
+            g_roll, g_pitch = rig.servos.angles_at(t_k)
         loop = asyncio.get_running_loop()
         if isinstance(loop, VirtualTimeLoop):
             ranges, codes, extra = self._measure(R, p, t_k)
