@@ -128,6 +128,9 @@ class LocalizationConfig(Section):
     ahrs_offset_walk_deg_sqrt_s: NonNeg = 0.02  # AHRS heading drift against the arena
     ahrs_offset_sigma_deg: NonNeg = 2.0  # initial uncertainty of that offset
     gate_chi2: Pos = 16.27  # 3 dof, 99.9 %
+    # Fixes from scans taken on the move are deskewed with the body's motion over the scan
+    # (marted.localization.deskew); false only to measure what that buys.
+    deskew: bool = True
     reset_after_rejections: Annotated[int, Field(ge=1)] = 3
 
     @model_validator(mode="after")

@@ -24,6 +24,7 @@ from marted.arena import ArenaMap
 from marted.attitude import ahrs, zeroing
 from marted.config import Config
 from marted.geometry import wrap_pi
+from marted.localization.deskew import BodyMotion
 from marted.localization.matching import Fix, Localizer, PosePrior
 from marted.localization.tracker import FixDecision, PoseTracker
 from marted.messages import Attitude, FloatArray, ImuSample, LidarScan, OccupancyGrid, Pose2D, Waypoint, WheelOdometry
@@ -39,6 +40,7 @@ from marted.planning.tiers import TierMaps, build_tier_maps
 
 HISTORY = 2000  # poses and attitudes kept for sweep assembly (>= 10 s at 62.5 Hz)
 TRACK_HISTORY = 128  # tracked states at their own times, for fixes from scans taken on the move
+LIDAR_STEPS_PER_TURN = 1440  # UTM-30LX-EW: 0.25 deg steps; a scan's 1081 take 1081 / 1440 of a turn
 # A scan newer than the last tracked state is met by extrapolating at most this far.
 EXTRAPOLATE_MAX_S = 0.1
 # Wheel speed older than this is not used to remove the centripetal acceleration of turns.
@@ -201,14 +203,31 @@ class Estimator:
         return self.tracker.yaw_hint_rad(at), self.tracker.sensor_prior(at)
 
     def localize(self, scan: LidarScan, *, initial: bool, yaw_hint_rad: float | None = None,
-                 prior: PosePrior | None = None) -> Fix:
+                 prior: PosePrior | None = None, motion: BodyMotion | None = None) -> Fix:
         """One-scan fix (thesis 3.2): the initial one breaks the start zone's symmetry; later ones
-        take a yaw hint and a pose prior (``Fix.ok`` gates on the confidence against it too)."""
+        take a yaw hint and a pose prior (``Fix.ok`` gates on the confidence against it too).
+        With the body's ``motion`` during the scan (:meth:`scan_motion`) it is deskewed first."""
         if initial:
-            return self.localizer.fix_scan(scan, initial=True)
+            return self.localizer.fix_scan(scan, initial=True, motion=motion)
         if prior is None:
-            return self.localizer.fix_scan(scan, initial=False, yaw_hint_rad=yaw_hint_rad)
-        return self.localizer.fix_tracked(scan, yaw_hint_rad, prior)
+            return self.localizer.fix_scan(scan, initial=False, yaw_hint_rad=yaw_hint_rad, motion=motion)
+        return self.localizer.fix_tracked(scan, yaw_hint_rad, prior, motion)
+
+    def scan_motion(self, scan: LidarScan) -> BodyMotion | None:
+        """The body's motion over a scan: the wheels' mean speed (fresh within ``SPEED_FRESH_S``)
+        and the AHRS yaw rate over the scan's own span (the last attitudes when the span is
+        newer). None when either is unknown."""
+        odo, att = self.odometry, self.attitudes
+        if odo is None or abs(odo.t_s - scan.t_s) > SPEED_FRESH_S or len(att) < 2:
+            return None
+        t0 = scan.t_s
+        t1 = t0 + scan.scan_period_s * len(scan.ranges_m) / LIDAR_STEPS_PER_TURN
+        if t1 > att[-1].t_s:
+            t0, t1 = att[-2].t_s, att[-1].t_s
+        y0, y1 = self.yaw_at(t0), self.yaw_at(t1)
+        if y0 is None or y1 is None or t1 - t0 <= 1e-4:
+            return None
+        return BodyMotion(0.5 * (odo.left_m_s + odo.right_m_s), wrap_pi(y1 - y0) / (t1 - t0))
 
     def apply_fix(self, fix: Fix, t_s: float, *, initial: bool,
                   at: tuple[float, float, float] | None = None, sweep_s: float = 0.0) -> FixDecision:

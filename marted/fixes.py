@@ -3,7 +3,8 @@
 A scan taken while driving is a delayed measurement: its prior and its correction are the tracked
 pose at the scan's own time (:meth:`marted.estimator.Estimator.body_at`), the correction then
 moves the track now. It also carries the motion over the uncertainty of its time against the
-track (:meth:`~marted.estimator.Estimator.timing_cov`). While a leg is driven a fix is taken
+track (:meth:`~marted.estimator.Estimator.timing_cov`) and is deskewed with the body's motion
+(``localization.deskew``). While a leg is driven a fix is taken
 every ``mission.moving_fix_interval_s`` from level scans, so legs end without a stop to fix.
 """
 
@@ -15,6 +16,7 @@ from typing import TYPE_CHECKING
 import structlog
 
 from marted import topics
+from marted.estimator import LIDAR_STEPS_PER_TURN
 from marted.localization.matching import Fix
 from marted.localization.tracker import body_from_sensor
 from marted.messages import LidarScan, Pose2D
@@ -25,7 +27,6 @@ if TYPE_CHECKING:
 
 log = structlog.get_logger(__name__)
 
-LIDAR_STEPS_PER_TURN = 1440  # UTM-30LX-EW: 0.25 deg steps, 1081 of them measured per 25 ms turn
 
 
 async def fix_from_scan(self: Primitives, scan: LidarScan, *, initial: bool, moving: bool) -> Fix:
@@ -33,15 +34,18 @@ async def fix_from_scan(self: Primitives, scan: LidarScan, *, initial: bool, mov
     correction are the tracked pose at the scan's own time (a delayed measurement)."""
     at = self.core.body_at(scan.t_s) if moving else None
     hint, prior = (None, None) if initial else self.core.tracked_inputs(at)
-    fix = await self.offload(lambda: self.core.localize(scan, initial=initial, yaw_hint_rad=hint, prior=prior))
+    motion = self.core.scan_motion(scan) if moving and self.config.localization.deskew else None
+    fix = await self.offload(lambda: self.core.localize(scan, initial=initial, yaw_hint_rad=hint, prior=prior,
+                                                        motion=motion))
     if not fix.ok:
         log.warning("no_fix", reason=fix.reason, moving=moving)
         return fix
     self.metrics.fixes += 1
     self.metrics.moving_fixes += int(moving)
     before = self.core.pose()
-    # The steps of a scan are measured one after another over 1081 of the 1440 steps of a turn.
-    sweep_s = scan.scan_period_s * len(scan.ranges_m) / LIDAR_STEPS_PER_TURN if moving else 0.0
+    # The steps of a scan are measured one after another over 1081 of the 1440 steps of a turn:
+    # a scan not deskewed spreads its pose over that time.
+    sweep_s = scan.scan_period_s * len(scan.ranges_m) / LIDAR_STEPS_PER_TURN if moving and motion is None else 0.0
     decision = self.core.apply_fix(fix, self.clock.now_s(), initial=initial, at=at, sweep_s=sweep_s)
     if not decision.accepted:
         self.metrics.fixes_rejected += 1

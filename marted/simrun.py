@@ -54,11 +54,17 @@ class _TruthScores:
     def __init__(self, rig: SimRig, recorder: Any) -> None:
         self.rig, self.recorder = rig, recorder
         self.fix_errors_m: list[float] = []  # the LIDAR's fixed position vs its true one
+        self.moving_fix_errors_m: list[float] = []  # of those, the scans taken on the move
         self.track_errors_m: list[float] = []  # the tracked body pose after the fix vs the truth now
 
     def on_fix(self, e: topics.FixEvent) -> None:
         _, p = self.rig.sensor_pose_at(e.scan.t_s)
-        self.fix_errors_m.append(math.hypot(e.fix.x_m - float(p[0]), e.fix.y_m - float(p[1])))
+        err_m = math.hypot(e.fix.x_m - float(p[0]), e.fix.y_m - float(p[1]))
+        self.fix_errors_m.append(err_m)
+        x0, y0, _, _, _, w0 = self.rig.pose_at(e.scan.t_s - 0.05)
+        x1, y1, _, _, _, w1 = self.rig.pose_at(e.scan.t_s)
+        if math.hypot(x1 - x0, y1 - y0) > 0.001 or abs(math.remainder(w1 - w0, math.tau)) > 0.001:
+            self.moving_fix_errors_m.append(err_m)
         if self.recorder is not None:  # what the error was scored against, for marted plot
             self.recorder.lidar_truth(e.scan.t_s, float(p[0]), float(p[1]))
         if e.pose_after is not None:
@@ -147,6 +153,7 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
     bus.subscribe(topics.FIX, scores.on_fix)
     daemon.warm_up()
     driven: list[tuple[float, float]] = []
+    track_errors_m: list[float] = []  # the tracked pose against the truth, every 0.25 s
     tilts: list[float] = []
     await daemon.start()
     mission = Mission(daemon.primitives)
@@ -156,6 +163,9 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
             await asyncio.sleep(0.25)
             s = rig.truth()
             driven.append((s.x_m, s.y_m))
+            tracked = daemon.core.pose()
+            if tracked is not None:
+                track_errors_m.append(math.hypot(tracked.x_m - s.x_m, tracked.y_m - s.y_m))
             if recorder is not None:
                 recorder.truth(clock.now_s(), s.x_m, s.y_m, s.yaw_rad, s.roll_rad, s.pitch_rad)
             if daemon.primitives.level_intended:
@@ -213,6 +223,11 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         "rms_localization_error_m": round(math.sqrt(float(np.mean(np.square(scores.fix_errors_m))))
                                           if scores.fix_errors_m else math.nan, 5),
         "max_tracking_error_m": round(max(scores.track_errors_m, default=math.nan), 4),
+        # Between fixes too: the tracked pose against the truth every 0.25 s of the mission.
+        "p99_tracking_error_m": round(float(np.percentile(track_errors_m, 99)) if track_errors_m else math.nan, 4),
+        "moving_fixes": m.moving_fixes,
+        "p99_moving_fix_error_m": round(float(np.percentile(scores.moving_fix_errors_m, 99))
+                                        if scores.moving_fix_errors_m else math.nan, 4),
         "max_scan_tilt_deg": round(max(tilts, default=math.nan), 3),
         "p99_scan_tilt_deg": round(float(np.percentile(tilts, 99)) if tilts else math.nan, 3),
         **_efficiency(config, result),

@@ -1,23 +1,18 @@
 """The Hokuyo UTM-30LX-EW as a measurement model: sensor pose, beam geometry, ranges, intensity, echoes.
 
 Steps per hardware.md section 2: 1081 (0..1080), step ``i`` at ``(i - 540) * 2*pi/1440``
-counter-clockwise about the sensor z axis. A beam is cast in 3D (:mod:`marted.sim.raycast`) from
-the sensor pose: body ``Rz(yaw) Ry(pitch) Rx(roll)`` on the ground, the mount offset
-``(lidar_forward_m, 0, lidar_height_m)``, the gimbal ``Rx(roll) Ry(pitch)`` (positive pitch: down).
+counter-clockwise about the sensor z axis, cast in 3D (:mod:`marted.sim.raycast`) from the body
+``Rz(yaw) Ry(pitch) Rx(roll)``, the mount ``(lidar_forward_m, 0, lidar_height_m)`` and the gimbal
+``Rx(roll) Ry(pitch)`` (positive pitch: down). Ranges: truth plus ``range_noise_m`` noise; TOO_NEAR
+and NO_OBJECT past the limits; ``dust_dropout`` the older per-beam dust. :func:`simulate_echo_scan`
+adds the EW's intensity ``I1 * rho * cos(incidence) / max(r, r_near)^2`` and up to 3 echoes a step,
+nearest first, with the dust of :mod:`marted.sim.dust` (an early weak echo; the surface behind).
 
-Ranges: the true distance plus Gaussian noise of ``range_noise_m``; below ``min_range_m`` TOO_NEAR,
-nothing within ``max_range_m`` NO_OBJECT; ``dust_dropout`` is the older independent per-beam dust
-(lost beams, some short spurious returns). :func:`simulate_echo_scan` adds what the EW variant
-reports: intensity ``I1 * rho * cos(incidence) / max(r, r_near)^2`` (Lambertian, regolith or
-structure reflectance, relative noise) and up to 3 echoes a step, nearest first, with the dust
-of :mod:`marted.sim.dust` (an early weak echo; a surface dimmed or lost behind it).
-
-A scan takes time (SCIP 2.0, C-42-03320B: the head turns anti-clockwise seen from above, step 0
-is measured first, the time stamp is the timer at step 0): step ``i`` is measured at
-``t_stamp + i * scan_period / 1440`` (:func:`step_times_s`). Every function taking a pose also
-takes one per step, ``R`` (N x 3 x 3) and ``p`` (N x 3), so each beam leaves from where the sensor
-was at its own time. Fidelity: no beam divergence, mixed pixels, range bias or sunlight; dust is
-cast from the scan's mean sensor position.
+A scan takes time (SCIP 2.0: the head turns anti-clockwise, the stamp is the timer at step 0):
+step ``i`` is measured at ``t_stamp + i * scan_period / 1440`` (:func:`step_times_s`), and every
+function taking a pose also takes one per step (``R`` N x 3 x 3, ``p`` N x 3). Left out: beam
+divergence, mixed pixels, range bias, sunlight; dust is cast from the scan's mean sensor position
+(``docs/simulator.md``).
 """
 
 from __future__ import annotations

@@ -11,9 +11,7 @@ While the IMU streams, the rig produces its samples as physics passes their time
 ``imu.data_interval_ms`` on the grid ``k * interval``) into a queue, so a slow reader gets every
 sample in order. Faults from ``sim.faults`` are time windows on the same clock. The last
 ``POSE_HISTORY_S`` of physics states are kept, so the sensor pose of a scan's every step can be
-asked for once the scan is over (:meth:`SimRig.sensor_poses_at`).
-
-The model in full, with what it leaves out: ``docs/simulator.md``.
+asked for once the scan is over (:meth:`SimRig.sensor_poses_at`). In full: ``docs/simulator.md``.
 """
 
 from __future__ import annotations
