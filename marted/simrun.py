@@ -72,6 +72,38 @@ class _TruthScores:
             self.track_errors_m.append(math.hypot(e.pose_after.x_m - tr.x_m, e.pose_after.y_m - tr.y_m))
 
 
+def first_crossing_map(rig: SimRig, daemon: Daemon) -> dict[str, Any]:
+    """The map as the rover first reaches the mining area, against the world's obstacles.
+
+    A true obstacle is ``missed`` when the map saw its footprint (from at most
+    ``mission.known_view_m``: the ground a later cycle drives over without sweeping) yet marks
+    none of it, ``unseen`` when it never saw it; ``false_cells`` are obstacle cells farther than
+    a cell from every true footprint (a crater's rim reaches 1.3 radii).
+    """
+    core, known_m = daemon.core, daemon.config.mission.known_view_m
+    grid, fusion = core.grid, core.fusion
+    res = grid.resolution_m
+    rows, cols = grid.cells.shape
+    cx = grid.origin_x_m + (np.arange(cols) + 0.5) * res
+    cy = grid.origin_y_m + (np.arange(rows) + 0.5) * res
+    marked = np.isin(grid.cells, (Cell.CONVEX, Cell.CONCAVE)) & ~fusion.fixed
+    near_truth = np.zeros(marked.shape, dtype=bool)
+    missed = unseen = 0
+    world = rig.world
+    for x, y, r, reach in ([(o.x_m, o.y_m, 0.5 * o.diameter_m, 0.5 * o.diameter_m) for o in world.rocks]
+                           + [(o.x_m, o.y_m, 0.5 * o.diameter_m, 0.65 * o.diameter_m) for o in world.craters]):
+        d = np.hypot(cx[None, :] - x, cy[:, None] - y)
+        near_truth |= d <= reach + res
+        foot = d <= r + 0.5 * res
+        if not (marked & foot).any():
+            if (foot & (fusion.range_m <= known_m)).any():
+                missed += 1
+            else:
+                unseen += 1
+    return {"obstacles": len(world.rocks) + len(world.craters), "missed": missed, "unseen": unseen,
+            "false_cells": int((marked & ~near_truth).sum())}
+
+
 def _efficiency(config: Config, result: MissionResult) -> dict[str, Any]:
     """The cycles against their lower bound (:mod:`marted.efficiency`) and time per state."""
     bounds = [cycle_bound_s(route_m, config) for _, _, route_m in result.cycle_log]
@@ -154,15 +186,19 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
     daemon.warm_up()
     driven: list[tuple[float, float]] = []
     track_errors_m: list[float] = []  # the tracked pose against the truth, every 0.25 s
+    first_map: dict[str, Any] | None = None
     tilts: list[float] = []
     await daemon.start()
     mission = Mission(daemon.primitives)
 
     async def sample_truth() -> None:
+        nonlocal first_map
         while True:
             await asyncio.sleep(0.25)
             s = rig.truth()
             driven.append((s.x_m, s.y_m))
+            if first_map is None and daemon.state_name == "dig":
+                first_map = first_crossing_map(rig, daemon)
             tracked = daemon.core.pose()
             if tracked is not None:
                 track_errors_m.append(math.hypot(tracked.x_m - s.x_m, tracked.y_m - s.y_m))
@@ -225,6 +261,7 @@ async def run_mission(config: Config, *, through_emulators: bool = False,
         "max_tracking_error_m": round(max(scores.track_errors_m, default=math.nan), 4),
         # Between fixes too: the tracked pose against the truth every 0.25 s of the mission.
         "p99_tracking_error_m": round(float(np.percentile(track_errors_m, 99)) if track_errors_m else math.nan, 4),
+        "first_crossing_map": first_map,
         "moving_fixes": m.moving_fixes,
         "p99_moving_fix_error_m": round(float(np.percentile(scores.moving_fix_errors_m, 99))
                                         if scores.moving_fix_errors_m else math.nan, 4),
