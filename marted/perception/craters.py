@@ -127,9 +127,17 @@ def hidden_bowls(holes: np.ndarray, low: np.ndarray, count: np.ndarray, near_roc
 
 
 def crater_obstacles(crater_mask: np.ndarray, below: np.ndarray, min_r_m: FloatArray, rim_ok: np.ndarray,
-                     grid: CellGrid, params: DetectParams) -> tuple[list[Obstacle], list[FloatArray], np.ndarray]:
+                     grid: CellGrid, params: DetectParams, shadow: np.ndarray | None = None
+                     ) -> tuple[list[Obstacle], list[FloatArray], np.ndarray]:
     """Step 5 for craters: components seen by enough returns below the ground, or holding a
-    hidden-crater cue (``rim_ok``). Returns (obstacles, footprints, accepted per label)."""
+    hidden-crater cue (``rim_ok``). Returns (obstacles, footprints, accepted per label).
+
+    Far out a small crater shows its far wall to one or two lines of sight only: fewer than
+    ``min_cluster_points`` returns below the ground. Half as many count when the component also
+    holds hidden ground (``shadow``) at least ``shadow_min_gap_m`` long: the near rim's shadow
+    in front of the returns below the ground, two cues of one bowl agreeing (a stray return has
+    ground returns in front of it; a crest's shadow ends on returns at ground level). Such a
+    crater, like a hidden one, gives no trustworthy depth."""
     crater_lab, n_crater = ndimage.label(crater_mask, structure=EIGHT)
     accepted = np.zeros(n_crater + 1, dtype=bool)
     obstacles: list[Obstacle] = []
@@ -139,9 +147,14 @@ def crater_obstacles(crater_mask: np.ndarray, below: np.ndarray, min_r_m: FloatA
         ncells = label_sums(None, crater_lab, n_crater)
         depth = label_minima(np.where(np.isfinite(min_r_m), min_r_m, 0.0), crater_lab, n_crater)
         rim_hits = label_sums(rim_ok, crater_lab, n_crater)
+        shadowed = np.zeros(n_crater, dtype=bool)
+        if shadow is not None:
+            gap_cells = label_sums(shadow, crater_lab, n_crater)
+            shadowed = (gap_cells >= round(params.shadow_min_gap_m / params.cell_m)) \
+                & (nbelow >= (params.min_cluster_points + 1) // 2)
         for label in range(1, n_crater + 1):
             seen = nbelow[label - 1] >= params.min_cluster_points
-            hidden = rim_hits[label - 1] > 0
+            hidden = rim_hits[label - 1] > 0 or shadowed[label - 1]
             if not (seen or hidden) or ncells[label - 1] < 2:
                 continue
             accepted[label] = True

@@ -196,6 +196,8 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig | DetectParams
     :class:`~marted.perception.result.NoGroundError` when there is no ground to compare with.
     """
     params = config if isinstance(config, DetectParams) else DetectParams.from_config(config)
+    # Floats whatever the caller passed: integer coordinates are other numba signatures.
+    sensor_xyz_m = (float(sensor_xyz_m[0]), float(sensor_xyz_m[1]), float(sensor_xyz_m[2]))
     pts, n_in, rejected = checked_cloud(points_m, sensor_xyz_m, params.max_range_m, region)
     hm = height_map(pts, params)
     # The low-block refit is for bare clouds, whose far craters show only the far-wall cue; on
@@ -209,7 +211,7 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig | DetectParams
     mask = _crater_cells(pts, hm, G, ev, params, sensor_xyz_m, missing_rays)
     cells = _hidden_craters(mask, hm, G, ev, rocks, hidden, params, region, sweep)
     craters, crater_fps, accepted = crater_obstacles(cells.mask, ev.below, res.min_r_m, cells.hidden, hm.grid,
-                                                     params)
+                                                     params, hidden.gap)
     g = hm.grid
     unknown = g.xy(*np.nonzero(hidden.gap & ~accepted))
     # Plain ground: a cell one cell away from anything that could be an obstacle, so a rim or a

@@ -130,6 +130,10 @@ def crop_cloud(points_m: FloatArray, sensor_xyz_m: tuple[float, float, float], m
     ``region``, how many points of the cloud are finite)."""
     r = region or Region(-np.inf, np.inf, -np.inf, np.inf)
     pts = np.ascontiguousarray(points_m, dtype=np.float64)
+    if not pts.flags.writeable:
+        # A read-only array (a cloud read by np.frombuffer) is another numba type: a copy costs
+        # 0.1 ms per 46 000 points, loading the kernel's second signature tens of milliseconds.
+        pts = pts.copy()
     out, finite = _crop(pts, float(sensor_xyz_m[0]), float(sensor_xyz_m[1]), float(max_range_m) ** 2,
                         float(r.x_min_m), float(r.x_max_m), float(r.y_min_m), float(r.y_max_m))
     return np.asarray(out), int(finite)
