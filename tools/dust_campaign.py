@@ -46,7 +46,7 @@ def variant_config(variant: str, seed: int, density_per_m: float, duration_s: fl
         base = base.with_updates(mission={"duration_s": duration_s})
     return base.with_updates(sim={"seed": seed, "dust": {"enabled": variant != "none", "density_per_m": density_per_m}},
                              lidar={"echo": "first" if variant == "first" else "surface"},
-                             paths={"state_dir": str(REPO / "run" / "state"), "log_dir": str(REPO / "run" / "log")},
+                             paths={"state_dir": str(REPO / "run" / "state")},
                              can={"dbc_path": str(REPO / "configs" / "marted_drive.dbc")})
 
 
