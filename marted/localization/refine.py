@@ -6,7 +6,8 @@ also plainly: the weighted score undervalues a near wall, the count a far one, s
 of every yaw hypothesis by either ranking are refined. Refinement is Gauss-Newton on the signed
 point-to-wall distances of the inliers with a shrinking gate and Huber weights, first on a
 sample of the returns, then in full for the results near the best; the covariance is
-``sigma^2 (J^T J)^-1`` of the final plain least-squares pass.
+``sigma^2 (J^T J)^-1`` of the plain least-squares sums of the final pass. A fit that reaches an
+optimum already found stops there (candidates of one wall pairing meet at one pose).
 """
 
 from __future__ import annotations
@@ -48,6 +49,8 @@ _FULL_FRACTION = 0.5
 _REFINE_FRACTION = 0.25
 _COARSE_POINTS = 192
 _HUBER_M = 0.015  # 1.5 sigma of the range noise
+# What a fit returns.
+CONVERGED, UNCONVERGED, ABANDONED = 0, 1, 2
 
 
 @njit
@@ -98,25 +101,30 @@ def _inv3(H: FloatArray, inv: FloatArray) -> float:
 @njit
 def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: float, ty: float,
             L: float, W: float, coarse_tol: float, fine_tol: float, stride: int, iterations: int,
-            out: FloatArray) -> None:
+            out: FloatArray, known: FloatArray, nk: int) -> int:
     """Gauss-Newton on the signed point-to-wall distances of the inliers; fills one table row.
 
     The gate shrinks from ``coarse_tol`` to ``fine_tol``; ``stride`` > 1 uses a sample of the
-    returns (a cheap first stage that sorts out which candidates deserve the full fit).
+    returns (a cheap first stage that sorts out which candidates deserve the full fit). Each
+    pass sums the Huber-weighted normal equations for the step and the plain ones for the
+    covariance, so the pass that converges also gives the statistics. Once at the final gate,
+    a pose within SAME_POSE of one of the first ``nk`` rows of ``known`` (converged optima: yaw,
+    tx, ty) is that optimum again: the fit stops and returns ABANDONED (the row is not filled);
+    otherwise CONVERGED or, out of iterations, UNCONVERGED.
     """
+    converged = False
     n = px.shape[0]
     H = np.zeros((3, 3))
     inv = np.empty((3, 3))
     lo = np.empty(4)  # per wall: extent of its inliers along the wall
     hi = np.empty(4)
-    converged = False
     for it in range(iterations + 1):
-        last = converged or it == iterations
         tol = max(fine_tol, coarse_tol * 0.5**it)
         c = np.cos(yaw)
         s = np.sin(yaw)
         g0 = g1 = g2 = 0.0
         h00 = h01 = h02 = h11 = h12 = h22 = 0.0
+        p00 = p01 = p02 = p11 = p12 = p22 = 0.0
         rss = 0.0
         count = 0
         score = 0.0
@@ -149,8 +157,17 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
                 w = LEFT
             if abs(r) > tol:
                 continue
-            # Huber weights while refining; the final pass gives plain least-squares J^T J.
-            h = 1.0 if (last or abs(r) <= _HUBER_M) else _HUBER_M / abs(r)
+            # Huber weights for the step; for the covariance's plain J^T J, what they took off.
+            h = 1.0
+            if abs(r) > _HUBER_M:
+                h = _HUBER_M / abs(r)
+                d = 1.0 - h
+                p00 += d * j0 * j0
+                p01 += d * j0 * j1
+                p02 += d * j0 * j2
+                p11 += d * j1 * j1
+                p12 += d * j1 * j2
+                p22 += d * j2 * j2
             g0 += h * j0 * r
             g1 += h * j1 * r
             g2 += h * j2 * r
@@ -178,7 +195,7 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
         H[1, 0], H[1, 1], H[1, 2] = h01, h11, h12
         H[2, 0], H[2, 1], H[2, 2] = h02, h12, h22
         det = _inv3(H, inv)
-        if last or not np.isfinite(det) or abs(det) < 1e-300:
+        if it == iterations or not np.isfinite(det) or abs(det) < 1e-300:
             break
         # The Gauss-Newton step -H^-1 g, written out (a 3x3 product through BLAS costs more than
         # the pass over the returns).
@@ -188,8 +205,14 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
         tx += s0
         ty += s1
         yaw += s2
-        # Converged at the final gate: one more pass gives the plain least-squares statistics.
-        converged = tol <= fine_tol and abs(s0) + abs(s1) < 1e-4 and abs(s2) < 1e-5
+        if tol <= fine_tol:
+            if abs(s0) + abs(s1) < 1e-4 and abs(s2) < 1e-5:
+                converged = True
+                break  # this pass's statistics stand (the step moved < 0.1 mm)
+            for q in range(nk):
+                if (abs(wrap(yaw - known[q, 0])) < SAME_POSE_RAD and abs(tx - known[q, 1]) < SAME_POSE_M
+                        and abs(ty - known[q, 2]) < SAME_POSE_M):
+                    return ABANDONED
     out[C_YAW] = wrap(yaw)
     out[C_TX] = tx
     out[C_TY] = ty
@@ -201,10 +224,20 @@ def _refine(px: FloatArray, py: FloatArray, wt: FloatArray, yaw: float, tx: floa
     out[C_XSPAN] = max(hi[START] - lo[START], hi[FAR] - lo[FAR], 0.0)
     out[C_YSPAN] = max(hi[RIGHT] - lo[RIGHT], hi[LEFT] - lo[LEFT], 0.0)
     sigma2 = rss / (count - 3) if count > 3 else np.inf
+    H[0, 0] += p00
+    H[0, 1] += p01
+    H[0, 2] += p02
+    H[1, 0] += p01
+    H[1, 1] += p11
+    H[1, 2] += p12
+    H[2, 0] += p02
+    H[2, 1] += p12
+    H[2, 2] += p22
     _inv3(H, inv)
     for a in range(3):
         for b in range(3):
             out[C_COV + 3 * a + b] = sigma2 * inv[a, b]
+    return CONVERGED if converged else UNCONVERGED
 
 
 @njit
@@ -232,10 +265,14 @@ def refine_candidates(px: FloatArray, py: FloatArray, wt: FloatArray, cand: Floa
     ns = seeds.shape[0]
     out = np.empty((min(2 * REFINE_PER_YAW * ny, nc) + ns, C_COLUMNS))
     refined = np.empty((out.shape[0], 3))
+    optima = np.empty((out.shape[0], 3))  # (yaw, tx, ty) of the first-stage fits that converged
     nr = 0
+    no = 0
     for j in range(ns):
-        _refine(px, py, wt, seeds[j, 0], seeds[j, 1], seeds[j, 2], L, W, coarse_tol, fine_tol, stride,
-                _STAGE1_ITERATIONS, out[nr])
+        if _refine(px, py, wt, seeds[j, 0], seeds[j, 1], seeds[j, 2], L, W, coarse_tol, fine_tol, stride,
+                   _STAGE1_ITERATIONS, out[nr], optima, 0) == CONVERGED:
+            optima[no, 0], optima[no, 1], optima[no, 2] = out[nr, C_YAW], out[nr, C_TX], out[nr, C_TY]
+            no += 1
         refined[nr, 0], refined[nr, 1], refined[nr, 2] = seeds[j, 0], seeds[j, 1], seeds[j, 2]
         nr += 1
     for rank in range(2):
@@ -257,10 +294,24 @@ def refine_candidates(px: FloatArray, py: FloatArray, wt: FloatArray, cand: Floa
                     break
             if dup:
                 continue
-            _refine(px, py, wt, cand[i, 0], cand[i, 1], cand[i, 2], L, W, coarse_tol, fine_tol, stride,
-                    _STAGE1_ITERATIONS, out[nr])
-            refined[nr, 0], refined[nr, 1], refined[nr, 2] = cand[i, 0], cand[i, 1], cand[i, 2]
+            # Counted against the yaw's budget even when it meets an optimum already found: that
+            # start, refined in full before, ended there too.
             per_yaw[int(cand[i, 3])] += 1
+            for q in range(no):
+                if (abs(wrap(cand[i, 0] - optima[q, 0])) < SAME_POSE_RAD and abs(cand[i, 1] - optima[q, 1])
+                        < SAME_POSE_M and abs(cand[i, 2] - optima[q, 2]) < SAME_POSE_M):
+                    dup = True
+                    break
+            if dup:
+                continue
+            status = _refine(px, py, wt, cand[i, 0], cand[i, 1], cand[i, 2], L, W, coarse_tol, fine_tol, stride,
+                             _STAGE1_ITERATIONS, out[nr], optima, no)
+            if status == ABANDONED:
+                continue
+            if status == CONVERGED:
+                optima[no, 0], optima[no, 1], optima[no, 2] = out[nr, C_YAW], out[nr, C_TX], out[nr, C_TY]
+                no += 1
+            refined[nr, 0], refined[nr, 1], refined[nr, 2] = cand[i, 0], cand[i, 1], cand[i, 2]
             nr += 1
     # Full fit over every return for the distinct first-stage results that score near the best.
     order1 = np.argsort(-out[:nr, C_SCORE])
@@ -282,7 +333,7 @@ def refine_candidates(px: FloatArray, py: FloatArray, wt: FloatArray, cand: Floa
         if dup:
             continue
         _refine(px, py, wt, row[C_YAW], row[C_TX], row[C_TY], L, W, fine_tol, fine_tol, 1, _ITERATIONS,
-                final[nf])
+                final[nf], optima, 0)
         nf += 1
     return final[:nf]
 
