@@ -16,6 +16,13 @@ w/o dust" those the same seed without dust (when it ran) does not have.
 With ``--truth`` every scan's echo choice is also scored against the simulator's truth (dust
 echoes taken as surface, surface steps left without a return). Results are kept per mission
 under ``--out`` (a rerun skips missions already done).
+
+``--sweeps`` runs single sweeps instead of missions: per seed a layout world (3 rocks, 2 craters),
+the rover at the end of the start zone, a 20 s dig's dust 1-2 m ahead of the LIDAR, then the
+daemon's multi-echo sweep with the surface-echo filter, detected twice: with the steps whose
+echoes were all dust as occluded (not seen), and as lost beams (what the detector did before);
+the same sweep without dust is the reference. Counts false obstacles not in the dustless sweep
+and the obstacles within 3 m in view found (as tools/detection_campaign.py counts them).
 """
 
 from __future__ import annotations
@@ -205,6 +212,102 @@ def _table(results: list[dict[str, Any]], variants: list[str]) -> str:
     return "\n".join(lines)
 
 
+def sweep_trial(seed: int, density_per_m: float) -> dict[str, Any]:
+    """One dusty sweep (see the module docstring), detected with and without the occlusion."""
+    import numpy as np
+
+    from marted.bench.perception_scenes import Scene, Truth, in_view, matches, scene_config, sweep_pitches
+    from marted.config import Config
+    from marted.messages import LidarScan, RangeCode
+    from marted.perception.detect import detect_sweep
+    from marted.perception.echo import EchoParams, surface_scan
+    from marted.perception.result import arena_region
+    from marted.perception.sweep import FRONT_STEP, STEP_RAD, Sweep, dust_stopped
+    from marted.sim.dust import DustField
+    from marted.sim.lidar_model import sensor_pose, simulate_echo_scan
+    from marted.sim.world import World
+
+    cfg = scene_config(Config(), rocks=3, craters=2).with_updates(
+        sim={"dust": {"enabled": True, "density_per_m": density_per_m}})
+    rng = np.random.default_rng(seed)
+    x, y, yaw = float(rng.uniform(0.7, 1.1)), float(rng.uniform(1.0, 2.8)), float(rng.uniform(-0.35, 0.35))
+    world = World.generate(cfg, seed)
+    sx, sy = x + cfg.rover.lidar_forward_m * math.cos(yaw), y + cfg.rover.lidar_forward_m * math.sin(yaw)
+    d, b = float(rng.uniform(1.0, 2.0)), yaw + float(rng.uniform(-0.4, 0.4))
+    dx, dy = sx + d * math.cos(b), sy + d * math.sin(b)
+    field = DustField(cfg.sim.dust, seed, forward_m=0.0)
+    dig_s = 20.0
+    for t in np.arange(0.0, dig_s, cfg.sim.dust.emit_interval_s):
+        field.note(float(t), dx, dy, 0.0, float(world.height_at(dx, dy)), True)
+    t_sweep = dig_s + float(rng.uniform(0.0, 5.0))
+    z = float(world.height_at(x, y))
+    params = EchoParams.from_config(cfg.lidar)
+    scans: dict[str, list[tuple[Any, Any, Any, Any]]] = {"dust": [], "clean": []}
+    for g in sweep_pitches(cfg):
+        R, pos = sensor_pose(x, y, z, 0.0, 0.0, yaw, 0.0, float(g), cfg.rover)
+        for key, dust in (("dust", field), ("clean", None)):
+            e = simulate_echo_scan(world, R, pos, np.random.default_rng([seed, len(scans[key])]), cfg.sim.lidar,
+                                   dust=dust, t_s=t_sweep, aux_rng=np.random.default_rng([seed, 7, len(scans[key])]))
+            raw = LidarScan(t_sweep, 0, 0, -FRONT_STEP * STEP_RAD, STEP_RAD, e.ranges_m, e.codes,
+                            intensities=e.intensities, echo_ranges_m=e.echo_ranges_m,
+                            echo_intensities=e.echo_intensities)
+            surf, _ = surface_scan(raw, params)
+            valid = surf.codes == RangeCode.VALID
+            scans[key].append((R, pos, np.where(valid, surf.ranges_m, np.nan), ~valid & dust_stopped(surf)))
+
+    def sweep_of(key: str, occluded: bool) -> Sweep:
+        rows = scans[key]
+        angles = (np.arange(rows[0][2].shape[0]) - FRONT_STEP) * STEP_RAD
+        return Sweep(np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows]), angles,
+                     np.stack([r[2] for r in rows]), np.stack([r[3] for r in rows]) if occluded else None)
+
+    region = arena_region(cfg.arena.length_m, cfg.arena.width_m, cfg.perception.wall_margin_m)
+    truth = tuple([Truth("rock", r.x_m, r.y_m, r.diameter_m, r.height_m) for r in world.rocks]
+                  + [Truth("crater", c.x_m, c.y_m, c.diameter_m, c.depth_m) for c in world.craters])
+    edges = [(r.x_m, r.y_m, r.diameter_m / 2.0) for r in world.rocks]
+    edges += [(c.x_m, c.y_m, c.diameter_m / 2.0 * 1.3) for c in world.craters]  # a rim reaches 1.3 radii
+    clean = detect_sweep(sweep_of("clean", False), cfg.perception, region)
+
+    def false_of(det: Any) -> list[tuple[str, float, float]]:
+        return [(o.kind, o.x_m, o.y_m) for o in det.obstacles
+                if not any(math.hypot(o.x_m - ex, o.y_m - ey) <= er + CLEARANCE_M for ex, ey, er in edges)]
+
+    clean_false = false_of(clean)
+    clean_scene = Scene(cfg, sweep_of("clean", False), truth, region)
+    out: dict[str, Any] = {"seed": seed, "dust_steps": int(sum(int(r[3].sum()) for r in scans["dust"])),
+                           "clean_false": len(clean_false),
+                           "clean_found": sum(matches(clean, t) for t in truth if in_view(clean_scene, t))}
+    for mode, occluded in (("occluded", True), ("lost", False)):
+        sweep = sweep_of("dust", occluded)
+        det = detect_sweep(sweep, cfg.perception, region)
+        new = [f for f in false_of(det) if not any(f[0] == k and math.hypot(f[1] - fx, f[2] - fy) <= MERGE_M
+                                                   for k, fx, fy in clean_false)]
+        scene = Scene(cfg, sweep, truth, region)
+        seen = [t for t in truth if in_view(scene, t)]
+        out[mode] = {"false_from_dust": len(new), "false_at": [[k, round(a, 2), round(c, 2)] for k, a, c in new],
+                     "found": sum(matches(det, t) for t in seen), "in_view": len(seen)}
+    return out
+
+
+def sweeps_main(first_seed: int, seeds: int, density_per_m: float, json_path: str | None) -> int:
+    rows = []
+    for seed in range(first_seed, first_seed + seeds):
+        r = sweep_trial(seed, density_per_m)
+        rows.append(r)
+        print(f"seed {seed}: {r['dust_steps']} steps stopped by dust; occluded: {r['occluded']['false_from_dust']} "
+              f"false, {r['occluded']['found']}/{r['occluded']['in_view']} found; as lost beams: "
+              f"{r['lost']['false_from_dust']} false {r['lost']['false_at']}, {r['lost']['found']}/"
+              f"{r['lost']['in_view']} found; without dust {r['clean_found']} found", flush=True)
+    for mode, name in (("occluded", "dust steps occluded"), ("lost", "dust steps as lost beams")):
+        print(f"{name}: {sum(r[mode]['false_from_dust'] for r in rows)} false obstacles from dust in "
+              f"{len(rows)} sweeps (seeds {first_seed}-{first_seed + seeds - 1}, {density_per_m:g} /m), "
+              f"{sum(r[mode]['found'] for r in rows)}/{sum(r[mode]['in_view'] for r in rows)} obstacles in view found "
+              f"(without dust {sum(r['clean_found'] for r in rows)})")
+    if json_path:
+        Path(json_path).write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--first-seed", type=int, default=0)
@@ -217,6 +320,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="also score every echo choice against the simulator's truth (dust taken as surface)")
     p.add_argument("--out", default="run/dust_campaign", metavar="DIR")
     p.add_argument("--json", metavar="FILE", help="also write every mission's result here")
+    p.add_argument("--sweeps", action="store_true", help="single dusty sweeps instead of missions (see above)")
     args = p.parse_args(argv)
     problems = []
     if not 0 <= args.first_seed <= 2**62:
@@ -235,6 +339,8 @@ def main(argv: list[str] | None = None) -> int:
     if problems:
         print(f"dust_campaign: {problems[0]}", file=sys.stderr)
         return 2
+    if args.sweeps:
+        return sweeps_main(args.first_seed, args.seeds, args.density_per_m, args.json)
     out.mkdir(parents=True, exist_ok=True)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results: list[dict[str, Any]] = []

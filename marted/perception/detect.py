@@ -68,6 +68,7 @@ class HiddenGround:
     gap: np.ndarray  # empty cells inside such a gap
     rockish: np.ndarray  # rock cells and their neighbours (a gap starting there is the rock's shadow)
     off_axis: np.ndarray  # beyond hidden_max_bearing_deg of an ordered sweep's heading
+    dust: np.ndarray  # where beams stopped by dust would have met the ground, and their neighbours
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,13 +127,14 @@ def _crater_evidence(hm: HeightMap, res: Residuals, rocks: Rocks, params: Detect
     return CraterEvidence(below, void, far_wall, low, rng_grid)
 
 
-def _hidden_ground(hm: HeightMap, rocks: Rocks, rng_grid_m: FloatArray, params: DetectParams,
+def _hidden_ground(hm: HeightMap, G: FloatArray, rocks: Rocks, rng_grid_m: FloatArray, params: DetectParams,
                    sensor_xyz_m: tuple[float, float, float], sweep: Sweep | None,
                    ground_z_m: float) -> tuple[HiddenGround, tuple[FloatArray, float, float]]:
     """Hidden ground: behind a crater's near rim, or behind a crest of the undulations. From a
     0.35 m sensor the two look alike, so a gap alone is not a crater. Hidden craters count only
     within ``hidden_max_bearing_deg`` of an ordered sweep's heading: further to the side its
-    lines meet the ground obliquely, far apart, with the attitude error magnified."""
+    lines meet the ground obliquely, far apart, with the attitude error magnified. Ground behind
+    a dust cloud was not seen: no crater cue counts there."""
     g = hm.grid
     sx, sy, _ = sensor_xyz_m
     rockish = ndimage.binary_dilation(rocks.rock_mask, structure=EIGHT)
@@ -145,21 +147,30 @@ def _hidden_ground(hm: HeightMap, rocks: Rocks, rng_grid_m: FloatArray, params: 
         off_axis = along < np.cos(np.radians(params.hidden_max_bearing_deg)) * rng_grid_m
     else:
         off_axis = np.zeros(hm.count.shape, dtype=bool)
-    return HiddenGround(gap, rockish, off_axis), (lines, hx, hy)
+    dust = np.zeros(hm.count.shape, dtype=bool)
+    if sweep is not None and sweep.occluded is not None:
+        rays = sweep.occluded_rays()
+        if rays[0].shape[0]:
+            dust = ndimage.binary_dilation((no_return_cells(rays, G, g, params.max_range_m) > 0) & (hm.count == 0),
+                                           structure=EIGHT)
+    return HiddenGround(gap, rockish, off_axis, dust), (lines, hx, hy)
 
 
 def _crater_cells(pts: FloatArray, hm: HeightMap, G: FloatArray, ev: CraterEvidence, params: DetectParams,
                   sensor_xyz_m: tuple[float, float, float],
-                  missing_rays: tuple[FloatArray, FloatArray] | None) -> np.ndarray:
+                  missing_rays: tuple[FloatArray, FloatArray] | None, dust: np.ndarray) -> np.ndarray:
     """Cells with points below the ground, crossed below it by a beam, or of a far wall, then
     the empty cells between them and the near rim; lost beams where the ground should be extend
-    such a crater (never start one: dust and absorbing patches lose single beams anywhere)."""
+    such a crater (never start one: dust and absorbing patches lose single beams anywhere).
+    Neither reaches into ground hidden by dust (``dust``): a beam lost there died in the cloud."""
     g = hm.grid
     near = nearest_by_bearing(pts, sensor_xyz_m[0], sensor_xyz_m[1], BEARING_BINS)
-    mask = shadow_walk((ev.below > 0) | ev.void | ev.far_wall, hm.count, g.ox_m, g.oy_m, g.cell_m,
+    seeds = (ev.below > 0) | ev.void | ev.far_wall
+    mask = shadow_walk(seeds, hm.count, g.ox_m, g.oy_m, g.cell_m,
                        sensor_xyz_m[0], sensor_xyz_m[1], SHADOW_WALK_M, near)
+    mask = (mask & ~dust) | seeds
     if missing_rays is not None and missing_rays[0].shape[0] > 0:
-        shadow = (no_return_cells(missing_rays, G, g, params.max_range_m) > 0) & (hm.count == 0)
+        shadow = (no_return_cells(missing_rays, G, g, params.max_range_m) > 0) & (hm.count == 0) & ~dust
         mask = ndimage.binary_propagation(mask, structure=EIGHT, mask=mask | shadow)
     return np.asarray(mask)
 
@@ -177,11 +188,13 @@ def _hidden_craters(mask: np.ndarray, hm: HeightMap, G: FloatArray, ev: CraterEv
             (region.x_min_m, region.x_max_m, region.y_min_m, region.y_max_m)
         rim_cells, rim_starts = rim_shadows(
             sweep.rotations, sweep.positions_m, sweep.angles_rad, sweep.ranges_m, G, g.ox_m, g.oy_m, g.cell_m,
-            g.block_m, hidden.rockish | rocks.near_rock, params.rim, box, (ev.below > 0) | ev.void)
+            g.block_m, hidden.rockish | rocks.near_rock | hidden.dust, params.rim, box, (ev.below > 0) | ev.void,
+            sweep.occluded_mask())
         rim_ok |= rim_shadow_craters(rim_cells, rim_starts, hm.count, hidden.off_axis, ev.low, g, region, params)
         mask |= rim_ok
     holes = hidden.gap & ~mask & ~hidden.off_axis
-    bowl = hidden_bowls(holes, ev.low, hm.count, rocks.near_rock, ev.rng_grid_m, g, region, params)
+    # A hole touching ground hidden by dust is not closed there (as next to a rock).
+    bowl = hidden_bowls(holes, ev.low, hm.count, rocks.near_rock | hidden.dust, ev.rng_grid_m, g, region, params)
     return CraterCells(mask | bowl, rim_ok | bowl)
 
 
@@ -207,8 +220,8 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig | DetectParams
     res = residuals(pts, G, hm.grid, params, sensor_xyz_m)
     rocks = _rocks(pts, res, hm.grid, params, sensor_xyz_m)
     ev = _crater_evidence(hm, res, rocks, params, sensor_xyz_m)
-    hidden, _ = _hidden_ground(hm, rocks, ev.rng_grid_m, params, sensor_xyz_m, sweep, ground_z_m)
-    mask = _crater_cells(pts, hm, G, ev, params, sensor_xyz_m, missing_rays)
+    hidden, _ = _hidden_ground(hm, G, rocks, ev.rng_grid_m, params, sensor_xyz_m, sweep, ground_z_m)
+    mask = _crater_cells(pts, hm, G, ev, params, sensor_xyz_m, missing_rays, hidden.dust)
     cells = _hidden_craters(mask, hm, G, ev, rocks, hidden, params, region, sweep)
     craters, crater_fps, accepted = crater_obstacles(cells.mask, ev.below, res.min_r_m, cells.hidden, hm.grid,
                                                      params, hidden.gap)

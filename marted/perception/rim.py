@@ -35,7 +35,8 @@ def _line_gap(R: np.ndarray, p: np.ndarray, c: np.ndarray, s: np.ndarray, k: int
 @njit(cache=True, nogil=True)
 def rim_shadows(R: np.ndarray, p: np.ndarray, angles: np.ndarray, ranges: np.ndarray, G: np.ndarray,
                 ox: float, oy: float, cell: float, block: float, rockish: np.ndarray, rp: RimParams,
-                box: tuple[float, float, float, float], seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                box: tuple[float, float, float, float], seen: np.ndarray,
+                occluded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Shadows cast by a crater's rim, from the ordered sweep (one beam index = one line of sight).
 
     Along one beam index the scans, nearest ground first, step a few cm apart over the ground.
@@ -52,7 +53,8 @@ def rim_shadows(R: np.ndarray, p: np.ndarray, angles: np.ndarray, ranges: np.nda
     crossed by the hidden stretch, jumps per cell at the jump's middle). A jump within
     ``far_rim_m`` past a return ``crater_thr`` below the ground on the same line of sight, or
     past a ``seen`` crater cell on the line back to the sensor, is the shadow of that crater's
-    far rim on the ground beyond it, not a hidden crater.
+    far rim on the ground beyond it, not a hidden crater. A step stopped by dust (``occluded``,
+    S x N) ends the stretch before it: no jump spans ground that was not looked at.
     """
     min_gap, max_gap, min_rim, max_rim = rp.min_gap_m, rp.max_gap_m, rp.min_rim_m, rp.max_rim_m
     min_prominence, min_step, near_m, far_m = rp.min_prominence_m, rp.min_step_m, rp.near_m, rp.far_m
@@ -80,6 +82,10 @@ def rim_shadows(R: np.ndarray, p: np.ndarray, angles: np.ndarray, ranges: np.nda
         for kk in range(S):
             k = order[kk]
             r = ranges[k, i]
+            if occluded[k, i]:
+                have = False
+                m = 0
+                continue
             if not np.isfinite(r):
                 continue
             x = p[k, 0] + r * (R[k, 0, 0] * c[i] + R[k, 0, 1] * s[i])

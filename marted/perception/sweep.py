@@ -8,7 +8,9 @@ sensor in body ``Rx(gimbal_roll) @ Ry(gimbal_pitch)``, beam ``i`` along
 ``(cos a_i, sin a_i, 0)`` in the sensor frame.
 
 The sweep keeps its rays in scan order (:class:`Sweep`): the default detector uses the rays that
-returned nothing as shadow evidence, which a bare cloud cannot give.
+returned nothing as shadow evidence, which a bare cloud cannot give. A step whose echoes were
+all rejected as dust (:mod:`marted.perception.echo`) is no such ray: its beam stopped in the
+cloud, so what lies behind it was not seen (``Sweep.occluded``), as behind a rock.
 """
 
 from __future__ import annotations
@@ -79,20 +81,30 @@ def configured_pitches(sass: SassConfig, lidar_height_m: float) -> FloatArray:
 @dataclass(frozen=True, slots=True)
 class Sweep:
     """The scans of one sweep in order: ``ranges_m[s, i]`` is NaN where beam ``i`` of scan ``s``
-    returned nothing. ``rotations[s]`` / ``positions_m[s]`` place scan ``s`` in the arena."""
+    returned nothing. ``rotations[s]`` / ``positions_m[s]`` place scan ``s`` in the arena.
+    ``occluded[s, i]`` (None: no step) marks a NaN step whose echoes were all dust."""
 
     rotations: FloatArray  # S x 3 x 3, sensor -> arena
     positions_m: FloatArray  # S x 3
     angles_rad: FloatArray  # N, beam angles in the sensor frame
     ranges_m: FloatArray  # S x N
+    occluded: np.ndarray | None = None  # S x N bool
 
     def __post_init__(self) -> None:
         s = self.ranges_m.shape[0] if self.ranges_m.ndim == 2 else -1
         if s < 0 or self.rotations.shape != (s, 3, 3) or self.positions_m.shape != (s, 3) \
-                or self.angles_rad.shape != (self.ranges_m.shape[1],):
+                or self.angles_rad.shape != (self.ranges_m.shape[1],) \
+                or (self.occluded is not None and self.occluded.shape != self.ranges_m.shape):
             raise PerceptionError(
                 f"inconsistent sweep arrays: ranges {self.ranges_m.shape}, rotations {self.rotations.shape}, "
-                f"positions {self.positions_m.shape}, angles {self.angles_rad.shape}")
+                f"positions {self.positions_m.shape}, angles {self.angles_rad.shape}"
+                + ("" if self.occluded is None else f", occluded {self.occluded.shape}"))
+
+    def occluded_mask(self) -> np.ndarray:
+        """S x N: the steps whose echoes were all dust (all False when none are marked)."""
+        if self.occluded is None:
+            return np.zeros(self.ranges_m.shape, dtype=np.bool_)
+        return np.asarray(self.occluded, dtype=np.bool_) & ~np.isfinite(self.ranges_m)
 
     @property
     def scans(self) -> int:
@@ -103,8 +115,16 @@ class Sweep:
         return np.asarray(_sweep_points(self.rotations, self.positions_m, self.angles_rad, self.ranges_m))
 
     def missing_rays(self) -> tuple[FloatArray, FloatArray]:
-        """(origins K x 3, unit directions K x 3) of the beams that returned nothing."""
-        o, d = _missing_rays(self.rotations, self.positions_m, self.angles_rad, self.ranges_m)
+        """(origins K x 3, unit directions K x 3) of the beams that returned nothing (not those
+        stopped by dust: they say nothing of the ground behind it)."""
+        o, d = _missing_rays(self.rotations, self.positions_m, self.angles_rad, self.ranges_m, self.occluded_mask())
+        return np.asarray(o), np.asarray(d)
+
+    def occluded_rays(self) -> tuple[FloatArray, FloatArray]:
+        """(origins K x 3, unit directions K x 3) of the beams stopped by dust."""
+        hidden = self.occluded_mask()
+        o, d = _missing_rays(self.rotations, self.positions_m, self.angles_rad,
+                             np.where(hidden, np.nan, 0.0), np.zeros(hidden.shape, dtype=np.bool_))
         return np.asarray(o), np.asarray(d)
 
     def sensor_xyz_m(self) -> tuple[float, float, float]:
@@ -155,22 +175,22 @@ def _sweep_points(R: np.ndarray, p: np.ndarray, angles: np.ndarray, ranges: np.n
 
 
 @njit(cache=True, nogil=True)
-def _missing_rays(R: np.ndarray, p: np.ndarray, angles: np.ndarray,
-                  ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _missing_rays(R: np.ndarray, p: np.ndarray, angles: np.ndarray, ranges: np.ndarray,
+                  skip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     S, N = ranges.shape
     c = np.cos(angles)
     s = np.sin(angles)
     m = 0
     for k in range(S):
         for i in range(N):
-            if not np.isfinite(ranges[k, i]):
+            if not np.isfinite(ranges[k, i]) and not skip[k, i]:
                 m += 1
     origins = np.empty((m, 3))
     dirs = np.empty((m, 3))
     m = 0
     for k in range(S):
         for i in range(N):
-            if np.isfinite(ranges[k, i]):
+            if np.isfinite(ranges[k, i]) or skip[k, i]:
                 continue
             for a in range(3):
                 origins[m, a] = p[k, a]
@@ -181,21 +201,34 @@ def _missing_rays(R: np.ndarray, p: np.ndarray, angles: np.ndarray,
 
 def assemble_sweep(scans: Sequence[LidarScan], pose_at: Callable[[float], BodyPose],
                    rover: RoverConfig) -> Sweep:
-    """Place every scan with the body pose at its timestamp and its own gimbal angles."""
+    """Place every scan with the body pose at its timestamp and its own gimbal angles; a step
+    without a surface return whose echoes (multi-echo scans) were all rejected is occluded."""
     if not scans:
         raise PerceptionError("a sweep needs at least one scan")
     count = scans[0].ranges_m.shape[0]
-    rotations, positions, ranges = [], [], []
+    rotations, positions, ranges, occluded = [], [], [], []
     for scan in scans:
         if scan.ranges_m.shape[0] != count or scan.first_step != scans[0].first_step:
             raise PerceptionError("all scans of a sweep need the same step range")
         R, p = sensor_pose(pose_at(scan.t_s), scan.gimbal_roll_rad, scan.gimbal_pitch_rad, rover)
         rotations.append(R)
         positions.append(p)
-        r = np.where(scan.codes == RangeCode.VALID, scan.ranges_m, np.nan)
+        valid = np.asarray(scan.codes) == RangeCode.VALID
+        r = np.where(valid, scan.ranges_m, np.nan)
         ranges.append(r.astype(np.float64))
+        occluded.append(~valid & dust_stopped(scan))
     return Sweep(np.stack(rotations), np.stack(positions), scans[0].angles_rad.astype(np.float64),
-                 np.stack(ranges))
+                 np.stack(ranges), np.stack(occluded))
+
+
+def dust_stopped(scan: LidarScan) -> np.ndarray:
+    """Per step: echoes came back (multi-echo or intensity scans) although no surface did, i.e.
+    the echo filter rejected them all as dust and the beam was stopped short."""
+    n = scan.ranges_m.shape[0]
+    if scan.echo_ranges_m is not None:
+        e = np.asarray(scan.echo_ranges_m, dtype=np.float64).reshape(n, -1)
+        return np.asarray(np.isfinite(e).any(axis=1))
+    return np.zeros(n, dtype=np.bool_)
 
 
 def _lerp_angle(a: float, b: float, f: float) -> float:
