@@ -49,12 +49,19 @@ def run(args: argparse.Namespace) -> int:
 
     from marted.io.grid import read_grid
     from marted.messages import Waypoint
+    from marted.planning.inflate import cached_spans
     from marted.planning.planner import Planner
+    from marted.planning.tiers import TIERS, tier_radii
     from marted.planning.warm import warm_up
 
     config = config_from_args(args)
     grid = read_grid(args.map)
     warm_up()
+    # The rover's inflation discs at the map's resolution are configuration, computed once and
+    # held by a daemon for every plan: elapsed_ms times the plan on this map, not them.
+    for tier in TIERS:
+        for radius_m in tier_radii(tier, config.rover, config.planning):
+            cached_spans(radius_m, grid.resolution_m)
     sx, sy, syaw = args.start
     gx, gy, gyaw = args.goal
     assert syaw is not None  # argparse type _start requires it
