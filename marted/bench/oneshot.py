@@ -3,9 +3,11 @@ the same operation warm, measured in the same run.
 
 Each CLI loads its kernels (numba cache) before its clock starts and prints ``elapsed_ms``:
 the operation itself (detect: the detection on the read cloud; plan: ``Planner.plan`` on the
-read grid; localize: reading the CSV and the fix). A fresh process pays what the warm-up does
-not cover: a kernel signature it did not load (a read-only array, integer coordinates), lazy
-imports, first-touch allocations. Here every round runs the CLI once in a fresh process, then
+read grid, the rover's inflation discs for its resolution computed before; localize: reading
+the CSV and the fix). Not in it: interpreter start, imports and the kernel loading (seconds).
+A fresh process pays what the warm-up does not cover: a kernel signature it did not load (a
+read-only array, integer coordinates), first-touch allocations. Every round runs the CLI once
+in a fresh process, then
 the same call ``WARM_CALLS`` times in this (warm) process; the figures are the medians and
 their ratio (issue 18 asks within 1.5x).
 
