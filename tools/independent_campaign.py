@@ -6,8 +6,9 @@
 Per seed and ground (gentle, rough): one scene of 2-4 rocks and craters 2.5-3.5 m ahead and one
 without obstacles. Every rock (85-150 mm) and crater (100-150 mm deep) within 3 m of the sensor
 must be found (a detection of its kind centred within its radius, 100 mm at least); a detection
-further than its radius + 0.15 m from every obstacle is false. Seeds 0-9 tuned the detector;
-100-119 are held out. ``--ordered`` also runs the same sweeps in scan order.
+further than its radius + 0.15 m from every obstacle is false. Seeds 0-9, 20-29, 100-119 and
+200-219 tuned the detector; 300-339 are held out. ``--ordered`` also runs the same sweeps in
+scan order.
 """
 
 from __future__ import annotations
