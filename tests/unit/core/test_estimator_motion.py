@@ -83,7 +83,8 @@ def test_known_along_stops_at_the_first_unseen_cell_of_the_corridor() -> None:
     # One cell 0.3 m beside the line at x = 3.0 seen only from 3 m: inside the 0.4 m corridor.
     r, c = core.grid.cell_of(3.0, 2.2)
     fusion.range_m[r, c] = 3.0
-    assert core.known_along_m(route, 0.4, 2.0, band) == pytest.approx(3.0 - 1.0 - 0.4 * math.sqrt(1 - 0.75**2), abs=0.06)
+    reach_m = 0.4 * math.sqrt(1 - 0.75**2)  # where the corridor first touches that cell
+    assert core.known_along_m(route, 0.4, 2.0, band) == pytest.approx(3.0 - 1.0 - reach_m, abs=0.06)
     # Outside the band nothing needs to be known.
     fusion.range_m[:, cx < 1.5] = np.inf
     assert core.known_along_m([(0.5, 1.9), (1.4, 1.9)], 0.4, 2.0, band) == pytest.approx(0.9)
