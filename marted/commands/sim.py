@@ -58,6 +58,7 @@ def _mission(config: Config, run_dir: Path, through_emulators: bool, realtime: b
     # Kernels first, outside the watched virtual time: compiling on a cold cache of a busy
     # machine takes longer than the stall limit (the daemon's own warm-up then finds them loaded).
     Estimator(config).warm_up()
+    _warm_simulator(config)
 
     # The CAN driver's reader thread needs a moment of real time to hand frames over.
     grace_s = 0.0005 if through_emulators else 0.0
@@ -72,6 +73,23 @@ def _mission(config: Config, run_dir: Path, through_emulators: bool, realtime: b
     write_outputs(outcome, run_dir, formats)
     summary: dict[str, Any] = outcome.summary
     return summary
+
+
+def _warm_simulator(config: Config) -> None:
+    """Cast one moving scan, with echoes, in the mission's world on a throwaway rig and noise
+    stream: the ray-casting kernels load (or compile, on a cold cache) before virtual time is
+    watched, not inside the first scan period of the mission."""
+    import numpy as np
+
+    from marted.clock import ManualClock
+    from marted.sim.lidar_model import simulate_echo_scan, simulate_scan
+    from marted.sim.rig import SimRig
+
+    rig = SimRig.from_config(config, ManualClock(0.0))
+    first, last = config.lidar.first_step, config.lidar.last_step
+    R, p = rig.scan_sensor_poses(0.0, first, last, (0.0, 0.0))
+    simulate_scan(rig.world, R, p, np.random.default_rng(0), config.sim.lidar, first, last)
+    simulate_echo_scan(rig.world, R, p, np.random.default_rng(0), config.sim.lidar, first, last)
 
 
 def _stalled_summary(config: Config, through_emulators: bool, err: Exception, wall_s: float) -> dict[str, Any]:
