@@ -39,6 +39,26 @@ def _mission_120s(record: bool) -> Callable[[], Callable[[], object]]:
     return setup
 
 
+def _efficiency(seeds: tuple[int, ...]) -> Callable[[], Callable[[], list[float]]]:
+    """Mission efficiency (cycle lower bound / actual, :mod:`marted.efficiency`) of full
+    10-minute missions on fixed seeds: how close the mission drives to its kinematic limit."""
+    def setup() -> Callable[[], list[float]]:
+        from marted import clock
+        from marted.config import load
+        from marted.simrun import run_mission
+
+        def run() -> list[float]:
+            out = []
+            for seed in seeds:
+                config = load("configs/sim.toml").with_updates(sim={"seed": seed})
+                out.append(float(clock.run(run_mission(config), virtual=True).summary["efficiency"]))
+            return out
+
+        return run
+
+    return setup
+
+
 def _realtime_lateness() -> Callable[[], list[float]]:
     """Attitude-task lateness (ms) over the first 40 s of a real-time mission.
 
@@ -127,6 +147,8 @@ CASES = [
               note="the same with the MCAP flight recording: the ratio is the recording overhead"),
     BenchCase("mission.sim_10min_wall", "s", _mission_10min, repeats=3, goal=30.0,
               note="one 10-minute simulated mission in virtual time (issue 8 goal: <= 30 s)"),
+    BenchCase("mission.efficiency", "x", _efficiency((0, 1, 2)), samples=True,
+              note="efficiency (cycle bound / actual) of 10-minute missions, seeds 0-2 (issue 20: >= 0.90)"),
     BenchCase("mission.plans_scratch", "ms", _mission_plans("scratch"), samples=True,
               note="every planning query of a 300 s mission (seed 1), each from scratch (paired)"),
     BenchCase("mission.plans_replan", "ms", _mission_plans("replan"), samples=True,
