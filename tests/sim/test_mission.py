@@ -44,6 +44,18 @@ def test_full_mission_digs_and_dumps_without_collision(seed: int) -> None:
     assert s["fixes_rejected"] <= 0.1 * s["fixes"]
     assert s["sim_s"] == pytest.approx(s["mission_s"], abs=1.0)
     assert s["imu_samples"] >= 0.95 * s["sim_s"] / 0.016
+    # On the move: most fixes from scans taken while driving (deskewed, against ground truth at
+    # their stamps), the track between fixes, and cycles after the first crossing that do not
+    # stop to sweep the mapped field.
+    assert s["moving_fixes"] >= 0.8 * s["fixes"]
+    assert s["p99_moving_fix_error_m"] <= 0.010
+    assert s["p99_tracking_error_m"] <= 0.050
+    assert s["cycles"] >= 5 and s["efficiency"] >= 0.8
+    later = [(t0, t1) for t0, t1, _ in out.mission.cycle_log[2:]]
+    assert later and not any(name == "sweep" and any(t0 <= t < t1 for t0, t1 in later)
+                             for t, name in out.mission.states)
+    fc = s["first_crossing_map"]
+    assert fc is not None and fc["obstacles"] == 5 and fc["missed"] == 0
 
 
 def _reasons(out: SimOutcome) -> str:
