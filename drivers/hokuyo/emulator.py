@@ -41,6 +41,7 @@ from .scan_source import (
     ranges_to_distances,
     source_link_down,
 )
+from .scans import MAX_ECHOES
 from .session import _Session
 
 # The emulator's public names, wherever they are defined.
@@ -75,7 +76,22 @@ class SentScan:
     sent_s: float
 
 
-_Measured = tuple[int, float, npt.NDArray[np.uint32]] | Exception
+_Scan = npt.NDArray[np.uint32] | EchoScan
+_Measured = tuple[int, float, _Scan] | Exception
+
+
+def _checked_scan(values: Any) -> _Scan:
+    """A source's scan as the replies take it: 1081 distances, or every echo of 1081 steps."""
+    if isinstance(values, EchoScan):
+        for name, a in (("distances_mm", values.distances_mm), ("intensities", values.intensities)):
+            if a.shape != (STEP_COUNT, MAX_ECHOES):
+                raise ValueError(f"scan source returned {name} of shape {a.shape}, "
+                                 f"expected ({STEP_COUNT}, {MAX_ECHOES})")
+        return values
+    v = np.asarray(values)
+    if v.shape != (STEP_COUNT,):
+        raise ValueError(f"scan source returned shape {v.shape}, expected ({STEP_COUNT},)")
+    return v.astype(np.uint32)
 
 
 class ScipEmulator:
@@ -290,10 +306,7 @@ class ScipEmulator:
             item: _Measured
             try:
                 t_ms, values = await self.source.next_scan()
-                v = np.asarray(values)
-                if v.shape != (STEP_COUNT,):
-                    raise ValueError(f"scan source returned shape {v.shape}, expected ({STEP_COUNT},)")
-                item = (self.counter_ms(int(t_ms)), int(t_ms) * 1e-3, v.astype(np.uint32))
+                item = (self.counter_ms(int(t_ms)), int(t_ms) * 1e-3, _checked_scan(values))
                 self.stats.scans_measured += 1
             except (ValueError, TypeError) as err:  # a scan source that breaks its contract
                 item = err
@@ -316,7 +329,7 @@ class ScipEmulator:
             self._subscribers.discard(queue)
 
     @staticmethod
-    async def _measure(queue: asyncio.Queue[_Measured]) -> tuple[int, float, npt.NDArray[np.uint32]]:
+    async def _measure(queue: asyncio.Queue[_Measured]) -> tuple[int, float, _Scan]:
         item = await queue.get()
         if isinstance(item, Exception):
             raise ValueError(str(item)) from item

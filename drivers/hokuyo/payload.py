@@ -1,10 +1,11 @@
 """The data of one emulated scan reply: clusters, intensities and extra echoes (UTM-30LX-EW).
 
-:func:`echo_model` is a simple physical model over the source's distances, not measured sensor
-data: strength falls as ``cos(incidence) / r^2``, and a beam footprint that straddles a depth edge
-returns a weaker second echo from the farther surface. A cluster reports its nearest valid step
-(an error code when none is valid), with that step's intensity and echoes; 2-char encodings
-(GS/MS) carry distances beyond 4095 mm as 4095.
+A source that measures every echo (the simulator's, with its dust) hands an :class:`EchoScan`
+that is sent as it is. For one that gives only distances, :func:`echo_model` is a simple physical
+model, not measured sensor data: strength falls as ``cos(incidence) / r^2``, and a beam footprint
+that straddles a depth edge returns a weaker second echo from the farther surface. A cluster
+reports its nearest valid step (an error code when none is valid), with that step's intensity
+and echoes; 2-char encodings (GS/MS) carry distances beyond 4095 mm as 4095.
 """
 
 from __future__ import annotations
@@ -107,17 +108,25 @@ def echo_model(distances_mm: npt.ArrayLike) -> EchoScan:
     return EchoScan(echoes.astype(np.uint32), strengths.astype(np.uint32))
 
 
-def encode_scan_payload(code: str, distances_mm: npt.ArrayLike, first: int, last: int, cluster: int) -> bytes:
-    """The data of one scan reply of ``code`` (GD, GE, HE, MS, ...) over steps first..last."""
+def encode_scan_payload(code: str, scan: npt.ArrayLike | EchoScan, first: int, last: int, cluster: int) -> bytes:
+    """The data of one scan reply of ``code`` (GD, GE, HE, MS, ...) over steps first..last.
+
+    ``scan`` is every echo of a source that measures them (:class:`EchoScan`), or distances in
+    mm whose intensities and echoes :func:`echo_model` supplies. Single-echo commands (GD/GS,
+    GE, MD/MS, ME) report each step's first echo, as the multi-echo commands list it first.
+    """
     fmt = SCAN_FORMATS[code]
-    d = np.asarray(distances_mm, dtype=np.uint32)[first:last + 1]
+    model = scan if isinstance(scan, EchoScan) else None
+    all_d = model.distances_mm[:, 0] if model is not None else np.asarray(scan, dtype=np.uint32)
+    d = all_d[first:last + 1]
     steps = _cluster_steps(d, cluster)
     if not fmt.intensity and not fmt.multi_echo:
         values = d[steps]
         if fmt.width == 2:
             values = np.minimum(values, MAX_2CHAR_MM)
         return encode_values(values, fmt.width)
-    model = echo_model(np.asarray(distances_mm, dtype=np.uint32))
+    if model is None:
+        model = echo_model(all_d)
     echo_mm = model.distances_mm[first:last + 1][steps]
     echo_i = model.intensities[first:last + 1][steps]
     if not fmt.multi_echo:

@@ -1,8 +1,11 @@
 """Where the SCIP emulator's scans come from: the simulated arena, or an analytic room.
 
 A source measures on the injected clock's 25 ms grid (2400 rpm, PP ``SCAN:2400``) and returns
-1081 distances in mm with SCIP error values (1..5, below DMIN) where there is no distance.
-:class:`SimScanSource` ray-casts the simulator's LIDAR at the rig's pose at each scan's own time;
+1081 distances in mm with SCIP error values (1..5, below DMIN) where there is no distance, or
+every echo of every step with its intensity (:class:`EchoScan`, UTM-30LX-EW multi-echo).
+:class:`SimScanSource` ray-casts the simulator's LIDAR at the rig's pose at each scan's own time,
+with the simulator's echoes, intensities and airborne dust (:mod:`marted.sim.dust`) when the
+mission has dust or streams intensities or echoes, as the plain simulator's LIDAR does;
 :class:`SyntheticScanSource` is an empty rectangular room for tests and benches.
 """
 
@@ -24,6 +27,8 @@ from .codec import (
     STEP_COUNT,
     STEP_RAD,
 )
+from .payload import MAX_INTENSITY, EchoScan
+from .scans import MAX_ECHOES
 
 SCAN_PERIOD_S = 0.025  # 2400 rpm
 MAX_DISTANCE_MM = 60_000  # PP DMAX
@@ -38,10 +43,11 @@ class ScanSource(Protocol):
 
     ``next_scan`` waits (on the injected clock) until the next scan is measured and returns its
     time in ms on that clock (the emulator maps it into the 24-bit counter) and 1081 distances
-    in mm, with SCIP error values (1..5, below DMIN) where there is no distance.
+    in mm, with SCIP error values (1..5, below DMIN) where there is no distance; or an
+    :class:`EchoScan` of 1081 steps when the source measures every echo and its intensity.
     """
 
-    async def next_scan(self) -> tuple[int, list[int] | npt.NDArray[np.integer]]: ...
+    async def next_scan(self) -> tuple[int, list[int] | npt.NDArray[np.integer] | EchoScan]: ...
 
 
 def source_link_down(source: ScanSource, t_s: float) -> bool:
@@ -71,6 +77,29 @@ def ranges_to_distances(ranges_m: npt.ArrayLike, codes: npt.ArrayLike) -> npt.ND
     mm = np.clip(np.rint(np.where(valid, r, 0.0) * 1000.0), DMIN_MM, MAX_DISTANCE_MM)
     errors = np.where((c >= 1) & (c <= 5), c, _SCIP_CODES[RangeCode.OTHER])
     return np.where(valid, mm, errors).astype(np.uint32)
+
+
+def echoes_to_wire(ranges_m: npt.ArrayLike, codes: npt.ArrayLike, echo_ranges_m: npt.ArrayLike,
+                   echo_intensities: npt.ArrayLike) -> EchoScan:
+    """The wire form of a multi-echo scan: mm and 3-char intensities, (steps, 3) each.
+
+    ``ranges_m``/``codes`` are the first echo (an error code where there is none);
+    ``echo_ranges_m``/``echo_intensities`` are every echo, nearest first, NaN where a step has
+    fewer. Column 0 is the first echo with its SCIP error value where invalid (intensity 0);
+    columns 1 and 2 hold whole mm of the extra echoes (at least DMIN), 0 where there is none.
+    """
+    er = np.asarray(echo_ranges_m, dtype=np.float64)
+    ei = np.asarray(echo_intensities, dtype=np.float64)
+    if er.ndim != 2 or er.shape[1] != MAX_ECHOES or ei.shape != er.shape:
+        raise ValueError(f"echoes need shape (steps, {MAX_ECHOES}) (got {er.shape} and {ei.shape})")
+    first = ranges_to_distances(ranges_m, codes)
+    present = np.isfinite(er)
+    mm = np.where(present, np.clip(np.rint(np.where(present, er, 0.0) * 1000.0), DMIN_MM, MAX_DISTANCE_MM), 0)
+    mm[:, 0] = first
+    strength = np.clip(np.rint(np.where(present, ei, 0.0)), 1, MAX_INTENSITY)
+    strength = np.where(present, strength, 0)
+    strength[:, 0] = np.where(first >= DMIN_MM, strength[:, 0], 0)
+    return EchoScan(mm.astype(np.uint32), strength.astype(np.uint32))
 
 
 class SyntheticScanSource:
@@ -112,12 +141,22 @@ class SyntheticScanSource:
 
 @dataclass(frozen=True, slots=True)
 class SimScanRecord:
-    """One scan as simulated and as sent: metres and codes from the model, mm on the wire."""
+    """One scan as simulated and as sent: metres and codes from the model, mm on the wire.
+
+    With echoes: ``echoes`` as sent and ``echo_is_dust`` (steps, 3), the simulator's truth of
+    which echoes the dust returned.
+    """
 
     t_ms: int
     ranges_m: npt.NDArray[np.float64]
     codes: npt.NDArray[np.uint8]
     distances_mm: npt.NDArray[np.uint32]
+    echoes: EchoScan | None = None
+    echo_is_dust: npt.NDArray[np.bool_] | None = None
+
+    @property
+    def dust_echoes(self) -> int:
+        return 0 if self.echo_is_dust is None else int(np.count_nonzero(self.echo_is_dust))
 
 
 class SimScanSource:
@@ -125,13 +164,16 @@ class SimScanSource:
 
     ``rig`` is a :class:`marted.sim.rig.SimRig`; its clock, ``sim.lidar`` settings and LIDAR
     noise stream are used unless given, so a run is repeatable for a seed. Ranges come from
-    :func:`marted.sim.lidar_model.simulate_scan` over all 1081 steps. ``history`` > 0 keeps that
-    many of the latest scans as :class:`SimScanRecord` (for checks against the wire).
+    :func:`marted.sim.lidar_model.simulate_scan` over all 1081 steps; with ``echoes`` (default:
+    the rig has dust on, or its ``lidar.stream_command`` is not MD) from
+    :func:`~marted.sim.lidar_model.simulate_echo_scan` with the rig's dust field, which draws the
+    same surface ranges and adds the echoes and intensities every reply then carries.
+    ``history`` > 0 keeps that many of the latest scans as :class:`SimScanRecord`.
     """
 
     def __init__(self, rig: Any, clock: Clock | None = None, lidar_cfg: Any = None, *,
                  rng: np.random.Generator | None = None, period_s: float = SCAN_PERIOD_S,
-                 history: int = 0) -> None:
+                 history: int = 0, echoes: bool | None = None) -> None:
         self._rig = rig
         self._clock: Clock = clock if clock is not None else rig.clock
         self._lidar_cfg = lidar_cfg if lidar_cfg is not None else rig.config.sim.lidar
@@ -140,6 +182,12 @@ class SimScanSource:
         self.history: list[SimScanRecord] = []
         self._history_max = history
         self._last_s = -math.inf
+        if echoes is None:
+            cfg = getattr(rig, "config", None)
+            dust_on = bool(cfg is not None and cfg.sim.dust.enabled)
+            echoes = dust_on or (cfg is not None and cfg.lidar.stream_command != "MD")
+        self.echoes = echoes
+        self.dust_echoes = 0  # dust echoes in the scans measured (the simulator's truth)
 
     def link_down(self, t_s: float) -> bool:
         """Inside the ``sim.faults.lidar_disconnect_at_s`` window of the rig."""
@@ -147,7 +195,7 @@ class SimScanSource:
         return bool(fault.active(t_s)) if fault is not None else False
 
     def scan_at(self, t_s: float) -> SimScanRecord:
-        from marted.sim.lidar_model import simulate_scan
+        from marted.sim.lidar_model import simulate_echo_scan, simulate_scan
 
         rig = self._rig
         if hasattr(rig, "sensor_pose_at"):
@@ -155,24 +203,40 @@ class SimScanSource:
         else:
             rig.advance_to(t_s)
             R, p = rig.sensor_pose_now()
-        ranges_m, codes = simulate_scan(rig.world, R, p, self._rng, self._lidar_cfg, 0, STEP_COUNT - 1)
-        return SimScanRecord(round(t_s * 1000.0), np.asarray(ranges_m, dtype=np.float64),
-                             np.asarray(codes, dtype=np.uint8), ranges_to_distances(ranges_m, codes))
+        t_ms = round(t_s * 1000.0)
+        if not self.echoes:
+            ranges_m, codes = simulate_scan(rig.world, R, p, self._rng, self._lidar_cfg, 0, STEP_COUNT - 1)
+            return SimScanRecord(t_ms, np.asarray(ranges_m, dtype=np.float64),
+                                 np.asarray(codes, dtype=np.uint8), ranges_to_distances(ranges_m, codes))
+        from marted.sim.dust import field_of
+
+        dust = field_of(rig)
+        field = dust if dust is not None else field_of(rig, always=True)
+        assert field is not None
+        e = simulate_echo_scan(rig.world, R, p, self._rng, self._lidar_cfg, 0, STEP_COUNT - 1,
+                               dust=dust, t_s=t_s, aux_rng=field.intensity_rng)
+        wire = echoes_to_wire(e.ranges_m, e.codes, e.echo_ranges_m, e.echo_intensities)
+        is_dust = np.asarray(e.echo_is_dust, dtype=bool)
+        self.dust_echoes += int(np.count_nonzero(is_dust))
+        return SimScanRecord(t_ms, np.asarray(e.ranges_m, dtype=np.float64), np.asarray(e.codes, dtype=np.uint8),
+                             wire.distances_mm[:, 0].copy(), wire, is_dust)
 
     def warm_up(self) -> None:
         """Cast one scan with a throwaway noise stream (imports, caches), so the first real one
         costs what every other does; the seeded LIDAR noise is left untouched."""
-        from marted.sim.lidar_model import simulate_scan
+        from marted.sim.lidar_model import simulate_echo_scan, simulate_scan
 
         R, p = self._rig.sensor_pose_now()
         simulate_scan(self._rig.world, R, p, np.random.default_rng(0), self._lidar_cfg, 0, STEP_COUNT - 1)
+        if self.echoes:
+            simulate_echo_scan(self._rig.world, R, p, np.random.default_rng(0), self._lidar_cfg, 0, STEP_COUNT - 1)
 
-    async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32]]:
+    async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32] | EchoScan]:
         t_s = self._last_s = _next_boundary_s(self._clock, self.period_s, self._last_s)
         await sleep_until(self._clock, t_s)
         record = self.scan_at(t_s)
         if self._history_max:
             self.history.append(record)
             del self.history[:-self._history_max]
-        return record.t_ms, record.distances_mm
+        return record.t_ms, record.echoes if record.echoes is not None else record.distances_mm
 
