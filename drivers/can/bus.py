@@ -4,13 +4,17 @@
 ``call_soon_threadsafe``. A failing ``recv`` (serial cable pulled, socket closed) is queued as the
 exception and ends the reader, so the owner sees it exactly once and can reopen. (python-can's
 Notifier is not used: on buses with a file descriptor it reads inside the loop and its errors
-never reach the listeners.)
+never reach the listeners.) On python-can's in-process ``virtual`` bus the sender hands each
+frame to the loop itself, as it sends (no reader thread): a frame is then never in flight while
+a virtual-time loop jumps ahead, so the simulator behind the real drivers does not depend on how
+soon a thread gets the CPU (a real bus delivers a frame in a fraction of a millisecond).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import queue
 import threading
 from typing import TYPE_CHECKING, Any
 
@@ -51,6 +55,43 @@ def open_bus(cfg: CanConfig) -> can.BusABC:
         raise DeviceNotFound("can", f"cannot open {cfg.interface} bus {cfg.channel!r} ({err}); {hint}") from err
 
 
+class _LoopDelivery(queue.Queue):  # type: ignore[type-arg]
+    """A virtual bus's receive queue that hands every frame put into it straight to the loop."""
+
+    def __init__(self, port: BusPort) -> None:
+        super().__init__()
+        self._port = port
+
+    def put(self, item: can.Message, block: bool = True, timeout: float | None = None) -> None:
+        if not self._port._stopping.is_set():
+            self._port._put(item)
+
+
+def _deliver_in_loop(bus: can.BusABC, port: BusPort) -> bool:
+    """Make a python-can virtual bus hand its frames to ``port`` as they are sent; False when
+    ``bus`` is no such bus (or one of another layout), which then needs a reader thread."""
+    from can.interfaces import virtual
+
+    if not isinstance(bus, virtual.VirtualBus):
+        return False
+    with virtual.channels_lock:
+        old = getattr(bus, "queue", None)
+        peers = getattr(bus, "channel", None)
+        if not isinstance(old, queue.Queue) or not isinstance(peers, list):
+            return False
+        index = next((k for k, q in enumerate(peers) if q is old), None)
+        if index is None:
+            return False
+        delivery = _LoopDelivery(port)
+        peers[index] = delivery
+        bus.queue = delivery
+    while True:  # frames that arrived before the port took the bus over
+        try:
+            port._put(old.get_nowait())
+        except queue.Empty:
+            return True
+
+
 class BusPort:
     """One open bus, a reader thread and the asyncio queue it fills (see the module docstring)."""
 
@@ -60,7 +101,8 @@ class BusPort:
         self._loop = loop
         self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._read, name=f"can-reader {bus.channel_info}", daemon=True)
-        self._thread.start()
+        if not _deliver_in_loop(bus, self):
+            self._thread.start()
 
     def _read(self) -> None:
         while not self._stopping.is_set():
@@ -79,7 +121,7 @@ class BusPort:
 
     def stop_reading(self) -> None:
         self._stopping.set()
-        if self._thread is not threading.current_thread():
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout=1.0)
 
     def close(self) -> None:

@@ -354,6 +354,58 @@ async def test_corrupted_frames_are_counted_and_skipped() -> None:
         assert odo.left_m == pytest.approx(b.emulator.travel_m[0], abs=0.004)
 
 
+async def test_a_changed_command_goes_out_at_once_while_driving() -> None:
+    async with bench() as b:
+        await drive_for(b, 0.2, 0.2, 0.3)
+        accepted = b.emulator.commands_accepted
+        await b.drive.send(DriveCommand(b.clock.now_s(), 0.0, 0.0))
+        assert b.drive.last_sent == (0.0, 0.0, True)  # not at the periodic task's next turn
+        for _ in range(5):
+            await asyncio.sleep(0)  # the frame's delivery and the controller's handling, no time
+        assert b.emulator.commands_accepted == accepted + 1
+        sent = b.drive.stats().frames_sent
+        await b.drive.send(DriveCommand(b.clock.now_s(), 0.0, 0.0))
+        assert b.drive.stats().frames_sent == sent  # an unchanged command is the task's to repeat
+
+
+def test_virtual_bus_frames_reach_the_loop_before_virtual_time_moves() -> None:
+    from marted import clock
+    from marted.drivers.can.bus import BusPort
+
+    async def main() -> list[tuple[float, int]]:
+        loop = asyncio.get_running_loop()
+        cfg = make_config().can
+        rx_bus, tx_bus = open_bus(cfg), open_bus(cfg)
+        early = can.Message(arbitration_id=0x181, data=b"\xff", is_extended_id=False)
+        tx_bus.send(early)  # sent before the port took the bus over: delivered first
+        port = BusPort(rx_bus, loop)
+
+        async def ticking() -> None:  # a timer always pending: a loop waiting for a thread jumps to it
+            for _ in range(100_000):
+                await asyncio.sleep(0.001)
+
+        ticker = asyncio.create_task(ticking())
+        got: list[tuple[float, int]] = []
+        try:
+            first = await port.queue.get()
+            assert isinstance(first, can.Message) and first.data == b"\xff"
+            for k in range(100):
+                t0 = loop.time()
+                tx_bus.send(can.Message(arbitration_id=0x181, data=bytes([k]), is_extended_id=False))
+                msg = await port.queue.get()
+                assert isinstance(msg, can.Message)
+                got.append((loop.time() - t0, msg.data[0]))
+        finally:
+            ticker.cancel()
+            port.close()
+            tx_bus.shutdown()
+        return got
+
+    got = clock.run(main(), virtual=True, real_io_grace_s=0.0)
+    assert [k for _, k in got] == list(range(100))
+    assert max(dt for dt, _ in got) == 0.0
+
+
 async def test_non_finite_command_is_refused_and_the_deadman_takes_over() -> None:
     async with bench() as b:
         await drive_for(b, 0.2, 0.2, 0.3)
