@@ -1,17 +1,17 @@
 """The drive over CAN: :class:`CanDrive` implements :class:`marted.hal.Drive` with python-can.
 
-The daemon hands in wheel speeds with :meth:`CanDrive.send`; a periodic task puts the latest one
-on the bus with a fresh rolling counter and CRC, and a reader (:mod:`.bus`) delivers odometry,
-speeds, status and heartbeats. The drive stops (zero speed, enable off) whenever it cannot vouch
-for the wheels: the command is older than ``can.command_timeout_ms``; a controller stream is not
-fresh (a frame is fresh only if its rolling counter advanced, so a silent controller and a stuck
-one repeating its frames both fault within ``can.odometry_timeout_ms``); bus-off or error-passive
+The daemon hands in wheel speeds with :meth:`CanDrive.send`, which sends a changed one at once; a
+periodic task repeats the latest with a fresh rolling counter and CRC, and a reader (:mod:`.bus`)
+delivers odometry, speeds, status and heartbeats. The drive stops (zero speed, enable off)
+whenever it cannot vouch for the wheels: the command is older than ``can.command_timeout_ms``; a
+controller stream is not fresh (a frame is fresh only if its rolling counter advanced, so a
+silent or stuck controller faults within ``can.odometry_timeout_ms``); bus-off or error-passive
 (SocketCAN error frames), a failed send or a dead reader (held ``can.fault_hold_ms`` and until
 the controller is heard; the bus is reopened with backoff); the controller reports a hard fault.
-A bus that reports no errors (slcan: python-can drops the adapter's status lines) and goes
-silent while commanding is reopened with backoff too, which restarts the adapter's controller.
-Other error frames are counted per kind and logged at most every 10 s; they do not hold the
-wheels. The controller's own 250 ms deadman stops the wheels if this process dies.
+A bus that reports no errors (slcan) and goes silent while commanding is reopened with backoff
+too, which restarts the adapter's controller. Other error frames are counted per kind and logged
+at most every 10 s; they do not hold the wheels. The controller's own 250 ms deadman stops the
+wheels if this process dies.
 """
 
 from __future__ import annotations
@@ -144,6 +144,12 @@ class CanDrive:
                 raise ValueError(f"drive command {name} must be finite (got {value!r})")
         self._command = command
         self._command_at_s = self._clock.now_s()
+        # While driving, a change goes out at once: waiting for the periodic task costs up to a
+        # period (12 mm at 0.25 m/s on a stop). Resuming from a stop is left to the task.
+        if (self._tasks and self._port is not None and not self._reader_dead and self._last_sent[2]
+                and (command.left_m_s, command.right_m_s, True) != self._last_sent
+                and not must_stop(self.faults())):
+            self._send_command(command.left_m_s, command.right_m_s, enable=True)
 
     def odometry(self) -> WheelOdometry:
         """Travel since :meth:`start` (unwrapped, continuous across controller reboots), the latest
