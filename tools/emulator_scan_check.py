@@ -4,7 +4,8 @@ Runs one ``marted sim --through-emulators`` mission in virtual time and matches 
 daemon publishes (after the real client and the daemon's gimbal stamping) to the scan the SCIP
 emulator's source cast, by its distances: the stamp's error is the published ``t_s`` minus the
 cast's time, the gimbal's the stamped angles minus the servo angles the cast used. ``--load N``
-runs N busy processes beside it (a shared machine, a campaign's other workers).
+runs N busy processes beside it (a shared machine, a campaign's other workers); the truth
+path's hash tells runs that drove alike, ``wall_s`` what the run cost.
 
     python tools/emulator_scan_check.py --seed 8 --duration-s 60 --load 2
 """
@@ -12,6 +13,7 @@ runs N busy processes beside it (a shared machine, a campaign's other workers).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import multiprocessing
 import sys
@@ -29,7 +31,7 @@ def _burn(stop_at: float) -> None:
         pass
 
 
-def check(seed: int, duration_s: float, config_path: str) -> dict[str, Any]:
+def check(seed: int, duration_s: float, config_path: str, grace_s: float = 0.0005) -> dict[str, Any]:
     from marted import clock, topics
     from marted.config import load
     from marted.drivers.hokuyo.scan_source import SimScanSource
@@ -57,9 +59,10 @@ def check(seed: int, duration_s: float, config_path: str) -> dict[str, Any]:
         daemon.bus.subscribe(topics.SCAN, on_scan)
 
     SimScanSource.scan_at = logged  # type: ignore[method-assign]
+    wall0 = time.perf_counter()
     try:
         outcome = clock.run(run_mission(config, through_emulators=True, hook=hook), virtual=True,
-                            real_io_grace_s=0.0005)
+                            real_io_grace_s=grace_s)
     finally:
         SimScanSource.scan_at = original  # type: ignore[method-assign]
     dt_ms, roll_mrad, pitch_mrad = [], [], []
@@ -79,7 +82,9 @@ def check(seed: int, duration_s: float, config_path: str) -> dict[str, Any]:
                 "max": round(float(a.max()), 3)}
 
     s = outcome.summary
+    path = hashlib.sha256(np.asarray(outcome.driven_xy).tobytes()).hexdigest()[:12]
     return {"seed": seed, "success": s["success"], "cycles": s["cycles"], "ended": s["ended"][:80],
+            "wall_s": round(time.perf_counter() - wall0, 1), "truth_path": path,
             "scans": len(published), "unmatched": unmatched, "stamp_error_ms": stats(dt_ms),
             "gimbal_roll_error_mrad": stats(roll_mrad), "gimbal_pitch_error_mrad": stats(pitch_mrad)}
 
@@ -90,16 +95,19 @@ def main() -> int:
     parser.add_argument("--duration-s", type=float, default=60.0)
     parser.add_argument("--config", default="configs/sim.toml")
     parser.add_argument("--load", type=int, default=0, help="busy processes beside the mission")
+    parser.add_argument("--grace-ms", type=float, default=0.5,
+                        help="real time the loop waits for real I/O before each virtual jump (marted sim: 0.5)")
     args = parser.parse_args()
-    if not 0 <= args.load <= 16 or args.duration_s <= 0:
-        print("emulator_scan_check: --load must be 0..16 and --duration-s positive", file=sys.stderr)
+    if not 0 <= args.load <= 16 or args.duration_s <= 0 or not 0 <= args.grace_ms <= 100:
+        print("emulator_scan_check: --load must be 0..16, --duration-s positive, --grace-ms 0..100",
+              file=sys.stderr)
         return 2
     burners = [multiprocessing.Process(target=_burn, args=(time.monotonic() + 3600.0,), daemon=True)
                for _ in range(args.load)]
     for p in burners:
         p.start()
     try:
-        print(json.dumps(check(args.seed, args.duration_s, args.config)))
+        print(json.dumps(check(args.seed, args.duration_s, args.config, args.grace_ms * 1e-3)))
     finally:
         for p in burners:
             p.terminate()
