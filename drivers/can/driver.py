@@ -105,7 +105,6 @@ class CanDrive:
         self._frames_sent = self._sends_failed = self._frames_bad = self._tx_overruns = self._reopens = 0
         self._last_sent: tuple[float, float, bool] = (0.0, 0.0, False)
 
-    # --- the Drive protocol -----------------------------------------------------------------
 
     async def start(self) -> None:
         if self._tasks:
@@ -144,8 +143,7 @@ class CanDrive:
                 raise ValueError(f"drive command {name} must be finite (got {value!r})")
         self._command = command
         self._command_at_s = self._clock.now_s()
-        # While driving, a change goes out at once: waiting for the periodic task costs up to a
-        # period (12 mm at 0.25 m/s on a stop). Resuming from a stop is left to the task.
+        # While driving a change goes out at once (the task's period: 12 mm at 0.25 m/s on a stop).
         if (self._tasks and self._port is not None and not self._reader_dead and self._last_sent[2]
                 and (command.left_m_s, command.right_m_s, True) != self._last_sent
                 and not must_stop(self.faults())):
@@ -164,7 +162,6 @@ class CanDrive:
             faults=self.faults(),
         )
 
-    # --- state for the daemon and tests --------------------------------------------------------
 
     def faults(self) -> tuple[str, ...]:
         """Every current reason the drive is stopped or degraded (sorted names)."""
@@ -206,7 +203,6 @@ class CanDrive:
         """The (left_m_s, right_m_s, enable) last put on the bus."""
         return self._last_sent
 
-    # --- internals -----------------------------------------------------------------------------
 
     def _log_transitions(self, faults: tuple[str, ...]) -> None:
         log_transitions(self._active_faults, faults)
@@ -369,8 +365,7 @@ class CanDrive:
         if isinstance(frame, HeartbeatFrame):
             if frame.node_id != self._cfg.controller_node_id:
                 return  # our own heartbeat echoed (udp_multicast) or another node
-            # Only the change to BOOTUP: a stuck node repeating its boot heartbeat must not keep
-            # resetting the counter checks (the first frame after a reset counts as fresh).
+            # Only the change to BOOTUP resets the counter checks (a stuck node repeats its boot).
             if frame.state == NmtState.BOOTUP and self._controller_nmt != NmtState.BOOTUP:
                 log.warning("motor controller (node %d) booted", frame.node_id)
                 self._wire_travel = None  # its travel restarts: keep our totals continuous
@@ -388,8 +383,7 @@ class CanDrive:
         else:
             return
         if self._checks[stream].check(frame.counter) < 0:
-            # The counter did not advance: a stuck sender repeating its last frame. Not fresh,
-            # and its content is not applied.
+            # The counter did not advance: a stuck sender repeating its last frame, not applied.
             self._repeated_at_s[stream] = now
             return
         self._fresh_at_s[stream] = now

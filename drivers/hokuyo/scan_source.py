@@ -32,6 +32,7 @@ from .scans import MAX_ECHOES
 
 SCAN_PERIOD_S = 0.025  # 2400 rpm
 MAX_DISTANCE_MM = 60_000  # PP DMAX
+STEPS_PER_TURN = 1440  # PP ARES: the head measures step i at stamp + i * period / ARES
 
 _SCIP_CODES = {RangeCode.NO_OBJECT: 1, RangeCode.TOO_NEAR: 2, RangeCode.MEASUREMENT_ERROR: 3,
                RangeCode.OUT_OF_RANGE_NEAR: 4, RangeCode.OTHER: 5}
@@ -194,11 +195,15 @@ class SimScanSource:
         fault = getattr(self._rig, "lidar_fault", None)
         return bool(fault.active(t_s)) if fault is not None else False
 
-    def scan_at(self, t_s: float) -> SimScanRecord:
+    def scan_at(self, t_s: float, gimbal_at_stamp: tuple[float, float] | None = None) -> SimScanRecord:
+        """The scan stamped ``t_s``; with ``gimbal_at_stamp`` (the servo angles read at the stamp)
+        each step is cast from the sensor pose at its own time (``sim.lidar.scan_motion``)."""
         from marted.sim.lidar_model import simulate_echo_scan, simulate_scan
 
         rig = self._rig
-        if hasattr(rig, "sensor_pose_at"):
+        if gimbal_at_stamp is not None:
+            R, p = rig.scan_sensor_poses(t_s, 0, STEP_COUNT - 1, gimbal_at_stamp, self.period_s)
+        elif hasattr(rig, "sensor_pose_at"):
             R, p = rig.sensor_pose_at(t_s)  # the pose at the scan's own time, not "now"
         else:
             rig.advance_to(t_s)
@@ -234,7 +239,12 @@ class SimScanSource:
     async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32] | EchoScan]:
         t_s = self._last_s = _next_boundary_s(self._clock, self.period_s, self._last_s)
         await sleep_until(self._clock, t_s)
-        record = self.scan_at(t_s)
+        gimbal = None
+        if getattr(self._lidar_cfg, "scan_motion", False) and hasattr(self._rig, "scan_sensor_poses"):
+            # SCIP 2.0: the stamp is step 0's time; the scan is sent once its last step is measured.
+            gimbal = self._rig.servos.angles_at(t_s)
+            await sleep_until(self._clock, t_s + (STEP_COUNT - 1) * self.period_s / STEPS_PER_TURN)
+        record = self.scan_at(t_s, gimbal)
         if self._history_max:
             self.history.append(record)
             del self.history[:-self._history_max]
