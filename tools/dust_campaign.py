@@ -62,7 +62,7 @@ def _false_obstacles(outcome: Any, puff_paths: list[tuple[float, float, float, f
     truth = [(r.x_m, r.y_m, r.diameter_m / 2.0) for r in world.rocks]
     truth += [(c.x_m, c.y_m, c.diameter_m / 2.0 * 1.3) for c in world.craters]  # a rim reaches 1.3 radii
     merged: list[tuple[str, float, float]] = []
-    for det in outcome.daemon.detections:
+    for det in outcome.daemon.core.detections:
         for o in det.obstacles:
             if any(math.hypot(o.x_m - x, o.y_m - y) <= r + CLEARANCE_M for x, y, r in truth):
                 continue
