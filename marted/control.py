@@ -41,7 +41,7 @@ class FollowParams:
     arrive_tolerance_m: float = 0.03
     k_heading: float = 2.5  # 1/s: heading error -> turn rate while driving
     k_cross: float = 3.0  # 1/(m s): cross-track error -> turn rate while driving
-    turn_decel_rad_s2: float = math.radians(120.0)  # how fast a spin in place slows onto its heading
+    k_turn: float = 3.0  # 1/s: heading error -> turn rate while turning in place
     min_turn_rate_rad_s: float = math.radians(4.0)
     min_speed_m_s: float = 0.03
     # Backing up the LIDAR sees nothing ahead of the motion: slower, over ground already driven.
@@ -156,9 +156,10 @@ def follow_step(
 
 
 def _turn(e: float, p: FollowParams, cross: float, remaining: float) -> FollowCommand:
-    # At the turn-rate limit until the rate that still stops within the error at the turn
-    # deceleration (omega = sqrt(2 alpha e)), so the spin ends on the heading without a slow tail.
-    mag = min(p.max_turn_rate_rad_s, math.sqrt(2.0 * p.turn_decel_rad_s2 * abs(e)))
-    omega = math.copysign(max(mag, p.min_turn_rate_rad_s), e)
+    omega = p.k_turn * e
+    mag = min(p.max_turn_rate_rad_s, max(p.min_turn_rate_rad_s, abs(omega)))
+    # Slow the last degrees so the spin does not overshoot the tolerance.
+    mag = min(mag, math.sqrt(2.0 * math.radians(120.0) * abs(e)))
+    omega = math.copysign(mag, e)
     left, right = _wheels(0.0, omega, p.track_m)
     return FollowCommand(left, right, "turn", e, cross, remaining)
