@@ -85,8 +85,10 @@ class LidarScan:
     ranges_m: FloatArray
     codes: UInt8Array
     scan_period_s: float = 0.025
-    # Gimbal angles at the scan's timestamp, filled in by whoever knows them (``gimbal_known``):
-    # a sensor on the gimbal that reports them, or the daemon from its servo history.
+    # Gimbal angles of the scan's mean plane, filled in by whoever knows them (``gimbal_known``):
+    # a sensor on the gimbal that reports them, or the daemon from its servo history. The steps
+    # are measured over 1081/1440 of the period while the servos move, so this is the angle at
+    # mid-scan (at the stamp for a sensor whose steps are not spread over time).
     gimbal_roll_rad: float = 0.0
     gimbal_pitch_rad: float = 0.0
     gimbal_known: bool = False

@@ -188,7 +188,10 @@ class SimLidar:
                 raise DeviceError("sim lidar", f"malformed scan at {t_k:.3f} s: checksum mismatch")
             break
         if self._motion:
-            g_roll, g_pitch = gimbal_start
+            # The scan's gimbal angles are those of its mean plane: linear from the stamp to the
+            # last step (as the steps are cast), so their mean is the mid-scan angle.
+            g_end = rig.servos.angles_at(self.clock.now_s())
+            g_roll, g_pitch = 0.5 * (gimbal_start[0] + g_end[0]), 0.5 * (gimbal_start[1] + g_end[1])
             R, p = rig.scan_sensor_poses(t_k, self.first_step, self.last_step, gimbal_start, _SCAN_PERIOD_S)
         else:
             R, p = rig.sensor_pose_at(t_k)

@@ -180,7 +180,8 @@ def test_a_scan_during_a_gimbal_slew_has_each_step_at_the_servos_angle_at_its_ti
     t = step_times_s(scan.t_s)  # type: ignore[attr-defined]
     pitch = np.array([rig.servos.pitch.angle_at(float(v)) for v in t])
     assert pitch[-1] - pitch[0] > math.radians(3.0)  # the servo moved a lot within the scan
-    assert scan.gimbal_pitch_rad == pytest.approx(pitch[0], abs=1e-12)  # type: ignore[attr-defined]
+    # The scan reports the angle of its mean plane: mid-way between its first and last step's.
+    assert scan.gimbal_pitch_rad == pytest.approx(0.5 * (pitch[0] + pitch[-1]), abs=1e-9)  # type: ignore[attr-defined]
     R, p = rig.sensor_poses_at(t, 0.0, pitch)
     truth, _ = simulate_scan(rig.world, R, p, np.random.default_rng(0), cfg.sim.lidar)
     ok = np.isfinite(truth)
