@@ -56,7 +56,7 @@ async def fix_from_scan(self: Primitives, scan: LidarScan, *, initial: bool, mov
     z, cov = body_from_sensor(fix, self.core.tracker.lidar_forward_m)
     body = Pose2D(scan.t_s, float(z[0]), float(z[1]), float(z[2]), cov)
     self.bus.publish(topics.FIX, topics.FixEvent(scan, fix, body, initial, decision.accepted, decision.reason,
-                                                 after))
+                                                 after, motion))
     log.info("fix", x_m=round(fix.x_m, 3), y_m=round(fix.y_m, 3), yaw_deg=round(math.degrees(fix.yaw_rad), 2),
              accepted=decision.accepted, moving=moving, moved_m=None if before is None or after is None else
              round(math.hypot(after.x_m - before.x_m, after.y_m - before.y_m), 3))

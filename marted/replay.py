@@ -29,13 +29,14 @@ from marted.errors import BadInput, MartedError
 from marted.estimator import Estimator
 from marted.io import foxglove as fx
 from marted.io.recording import RecordedMessage, Recording, read_recording
+from marted.localization.deskew import BodyMotion
 from marted.messages import LidarScan, Obstacle, OccupancyGrid, PointCloud, Waypoint
 from marted.perception.result import PerceptionError
 from marted.perception.sweep import FRONT_STEP, STEP_RAD, BodyPose, assemble_sweep
 from marted.planning.planner import PlanningError
 
 # The channels a replay reads; every other one is skipped without decoding.
-TOPICS = frozenset({"/scan", "/pose", "/fix/lidar", "/cloud", "/sweep", "/obstacles", "/grid", "/plan"})
+TOPICS = frozenset({"/scan", "/pose", "/fix/motion", "/fix/lidar", "/cloud", "/sweep", "/obstacles", "/grid", "/plan"})
 
 
 class ReplayError(BadInput):
@@ -141,6 +142,7 @@ class _Replay:
         self.replayed_grid: OccupancyGrid = self.base_grid
         self.grid: OccupancyGrid = self.base_grid  # in force for planning
         self.scans: dict[int, LidarScan] = {}
+        self.motions: dict[int, BodyMotion] = {}  # by scan time: the motion each moving fix was deskewed with
         self.last_pose_yaw: float | None = None
         self.cloud: tuple[int, bytes] | None = None
         self.detection: tuple[int, Any] | None = None  # (log time, Detection or error text)
@@ -168,6 +170,10 @@ class _Replay:
     # ---------------------------------------------------------------- inputs
     def on_scan(self, m: RecordedMessage, msg: Any) -> None:
         self.scans[fx.time_ns(fx.seconds(msg.timestamp))] = scan_from(msg)
+
+    def on_fix_motion(self, m: RecordedMessage, doc: dict[str, Any]) -> None:
+        self.motions[fx.time_ns(float(doc["t_s"]))] = BodyMotion(float(doc["speed_m_s"]), float(doc["yaw_rate_rad_s"]),
+                                                                 float(doc["lateral_m_s"]))
 
     def on_pose(self, m: RecordedMessage, msg: Any) -> None:
         self.last_pose_yaw = fx.pose2d_from(msg).yaw_rad
@@ -199,7 +205,8 @@ class _Replay:
             return
         initial = self.last_pose_yaw is None
         hint = None if initial else self.last_pose_yaw
-        fix = self.core.localize(scan, initial=initial, yaw_hint_rad=hint)
+        motion = self.motions.pop(fx.time_ns(rec.t_s), None)  # a fix on the move: deskewed as it was
+        fix = self.core.localize(scan, initial=initial, yaw_hint_rad=hint, motion=motion)
         base = {"t_s": self.now_s, "initial": initial,
                 "recorded": {"x_m": rec.x_m, "y_m": rec.y_m, "yaw_rad": rec.yaw_rad}}
         if not fix.ok:

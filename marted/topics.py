@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from marted.bus import Topic
+from marted.localization.deskew import BodyMotion
 from marted.localization.matching import Fix
 from marted.messages import (
     Attitude,
@@ -49,6 +50,7 @@ class FixEvent:
     accepted: bool
     reason: str
     pose_after: Pose2D | None
+    motion: BodyMotion | None = None  # the body's motion the scan was deskewed with (on the move)
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,11 @@ def _telemetry(recorder: Recorder, e: topics.TelemetryEvent) -> None:
 
 
 def _fix(recorder: Recorder, e: topics.FixEvent) -> None:
+    if e.motion is not None:  # first: replay deskews the scan of the /fix/lidar that follows
+        m = e.motion
+        recorder.json("/fix/motion", "marted.ScanMotion", {"t_s": e.scan.t_s, "speed_m_s": m.speed_m_s,
+                                                           "yaw_rate_rad_s": m.yaw_rate_rad_s,
+                                                           "lateral_m_s": m.lateral_m_s})
     recorder.pose(e.body, channel="/fix")
     f = e.fix
     recorder.pose(Pose2D(e.scan.t_s, f.x_m, f.y_m, f.yaw_rad, f.cov), channel="/fix/lidar")

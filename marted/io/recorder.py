@@ -289,9 +289,7 @@ class Recorder:
             self._write("/obstacles", "foxglove.SceneUpdate", fx.obstacles_scene(t_s, obstacles).SerializeToString())
 
     def drive(self, c: DriveCommand) -> None:
-        if self._wants("/drive"):
-            self._write("/drive", "marted.DriveCommand",
-                        _json({"t_s": c.t_s, "left_m_s": c.left_m_s, "right_m_s": c.right_m_s}))
+        self.json("/drive", "marted.DriveCommand", {"t_s": c.t_s, "left_m_s": c.left_m_s, "right_m_s": c.right_m_s})
 
     def odometry(self, o: WheelOdometry) -> None:
         if self._wants("/odometry"):
@@ -300,22 +298,23 @@ class Recorder:
                 "right_m_s": o.right_m_s, "faults": list(o.faults)}))
 
     def state(self, t_s: float, state: str, detail: str = "") -> None:
-        if self._wants("/state"):
-            self._write("/state", "marted.State", _json({"t_s": t_s, "state": state, "detail": detail}))
+        self.json("/state", "marted.State", {"t_s": t_s, "state": state, "detail": detail})
 
     def log(self, t_s: float, level: str, name: str, message: str) -> None:
         if self._wants("/log"):
             self._write("/log", "foxglove.Log", fx.log(t_s, level, name, message).SerializeToString())
 
     def truth(self, t_s: float, x_m: float, y_m: float, yaw_rad: float, roll_rad: float, pitch_rad: float) -> None:
-        if self._wants("/truth"):
-            self._write("/truth", "marted.Truth", _json({
-                "t_s": t_s, "x_m": x_m, "y_m": y_m, "yaw_rad": yaw_rad, "roll_rad": roll_rad,
-                "pitch_rad": pitch_rad}))
+        self.json("/truth", "marted.Truth", {"t_s": t_s, "x_m": x_m, "y_m": y_m, "yaw_rad": yaw_rad,
+                                             "roll_rad": roll_rad, "pitch_rad": pitch_rad})
+
+    def json(self, topic: str, schema: str, doc: dict[str, Any]) -> None:
+        """A JSON message on ``topic`` with one of the ``marted.*`` schemas."""
+        if self._wants(topic):
+            self._write(topic, schema, _json(doc))
 
     def lidar_truth(self, t_s: float, x_m: float, y_m: float) -> None:
-        if self._wants("/truth/lidar"):
-            self._write("/truth/lidar", "marted.LidarTruth", _json({"t_s": t_s, "x_m": x_m, "y_m": y_m}))
+        self.json("/truth/lidar", "marted.LidarTruth", {"t_s": t_s, "x_m": x_m, "y_m": y_m})
 
     # -- internals ---------------------------------------------------------------------------
 

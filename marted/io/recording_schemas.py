@@ -94,6 +94,9 @@ SCHEMAS: dict[str, ChannelSchema] = {
             "scan_t_s", "gimbal_roll_rad", "gimbal_pitch_rad", "x_m", "y_m", "z_m", "roll_rad", "pitch_rad",
             "yaw_rad")}},
         "per scan of one sweep: its time, gimbal angles and the body pose it was placed with"),
+    "marted.ScanMotion": _json_schema("marted.ScanMotion", {
+        "t_s": _NUM, "speed_m_s": _NUM, "yaw_rate_rad_s": _NUM, "lateral_m_s": _NUM},
+        "the body's motion a fix's scan (stamped t_s) was deskewed with"),
     "marted.State": _json_schema("marted.State", {"t_s": _NUM, "state": _STR, "detail": _STR},
                                  "mission state change"),
     "marted.Truth": _json_schema("marted.Truth", {

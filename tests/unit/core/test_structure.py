@@ -44,7 +44,7 @@ KNOWN_CYCLES: list[frozenset[str]] = [
 # Modules over MAX_MODULE_LINES: path -> its length when allowlisted.
 KNOWN_LONG_MODULES: dict[str, int] = {
     "drivers/hokuyo/client.py": 401,
-    "marted/io/recorder.py": 447,
+    "marted/io/recorder.py": 446,
     "marted/sim/world.py": 406,
 }
 # Module docstrings over MAX_DOCSTRING_LINES: path -> their length when allowlisted.
