@@ -24,7 +24,7 @@ from marted.clock import Clock, within
 from marted.config import Config
 from marted.control import ARC_SPIN_ABOVE_RAD, SPIN_ABOVE_RAD, FollowCommand, FollowParams, follow_step
 from marted.errors import DeviceError
-from marted.estimator import LIDAR_STEPS_PER_TURN, Estimator
+from marted.estimator import Estimator
 from marted.faults import FaultBoard
 from marted.gimbal_history import GimbalHistory
 from marted.hal import Devices
@@ -171,11 +171,9 @@ class DeviceSteps:
             return  # measured before it was asked for (a driver's queue holds the latest few)
         if not scan.gimbal_known:
             # A sensor that knows nothing of the gimbal: stamp the scan with the servo angles at
-            # its own mid-scan time (step 0 at the stamp, 1081 of 1440 steps of a turn after it),
-            # not at its (later) read.
+            # the scan's own time, not at its (later) read.
             self.gimbal_history.record(self.devices.gimbal.state())
-            mid_s = scan.t_s + 0.5 * scan.scan_period_s * (len(scan.ranges_m) - 1) / LIDAR_STEPS_PER_TURN
-            roll_rad, pitch_rad = self.gimbal_history.at(mid_s)
+            roll_rad, pitch_rad = self.gimbal_history.at(scan.t_s)
             scan = replace(scan, gimbal_roll_rad=roll_rad, gimbal_pitch_rad=pitch_rad, gimbal_known=True)
         scan = self.core.surface_scan(scan)  # the echo of each step that belongs to a surface
         self.bus.publish(topics.SCAN, scan)  # what the estimator takes (replay redoes it from this)

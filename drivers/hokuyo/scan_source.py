@@ -239,12 +239,7 @@ class SimScanSource:
     async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32] | EchoScan]:
         t_s = self._last_s = _next_boundary_s(self._clock, self.period_s, self._last_s)
         await sleep_until(self._clock, t_s)
-        gimbal = None
-        if getattr(self._lidar_cfg, "scan_motion", False) and hasattr(self._rig, "scan_sensor_poses"):
-            # SCIP 2.0: the stamp is step 0's time; the scan is sent once its last step is measured.
-            gimbal = self._rig.servos.angles_at(t_s)
-            await sleep_until(self._clock, t_s + (STEP_COUNT - 1) * self.period_s / STEPS_PER_TURN)
-        record = self.scan_at(t_s, gimbal)
+        record = self.scan_at(t_s)
         if self._history_max:
             self.history.append(record)
             del self.history[:-self._history_max]

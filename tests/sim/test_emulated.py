@@ -46,7 +46,10 @@ def test_through_emulators_is_repeatable_under_load_and_drives_as_the_plain_simu
     quiet = through_emulators(config)
     with busy_thread():
         loaded = through_emulators(config)
-    assert quiet.driven_xy == loaded.driven_xy  # the CAN frames never wait for a thread
+    # The CAN frames never wait for a thread. The LIDAR's scans come over TCP (real I/O), so a
+    # fix on the move may be applied a drive period later under load (3 mm measured on seed 8).
+    assert len(quiet.driven_xy) == len(loaded.driven_xy)
+    assert max(math.dist(a, b) for a, b in zip(quiet.driven_xy, loaded.driven_xy, strict=True)) < 0.010
     # Where the rover stood (to sweep): a leg ends where it does on the plain simulator, but for
     # the odometry's age (CAN frames every 20 ms: 5 mm at 0.25 m/s). A command that waited for the
     # driver's periodic task ended the first leg 26 mm further on.

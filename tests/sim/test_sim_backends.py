@@ -125,7 +125,10 @@ def test_lidar_scans_every_25_ms_with_gimbal_angles_at_their_timestamps() -> Non
     rate = math.radians(cfg.gimbal.rate_dps)
     for s in scans:
         assert s.ranges_m.shape == (1081,) and s.codes.dtype == np.uint8
-        assert s.gimbal_pitch_rad == pytest.approx(min(math.radians(20.0), rate * s.t_s), abs=1e-12)
+        # The scan's mean plane: the servo ramp's angle half-way from step 0 to step 1080.
+        end_s = s.t_s + 1080 * 0.025 / 1440
+        ramp = [min(math.radians(20.0), rate * t) for t in (s.t_s, end_s)]
+        assert s.gimbal_pitch_rad == pytest.approx(0.5 * (ramp[0] + ramp[1]), abs=1e-9)
     # Level scan (t = 0) straight ahead sees the far wall at its distance within the noise.
     first = scans[0]
     front = first.ranges_m[540 - 20:540 + 21]
