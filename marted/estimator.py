@@ -23,7 +23,7 @@ from scipy import ndimage
 from marted.arena import ArenaMap
 from marted.attitude import ahrs, zeroing
 from marted.config import Config
-from marted.geometry import wrap_pi
+from marted.geometry import LIDAR_STEPS_PER_REV, wrap_pi
 from marted.localization.deskew import BodyMotion
 from marted.localization.matching import Fix, Localizer, PosePrior
 from marted.localization.tracker import FixDecision, PoseTracker
@@ -40,7 +40,6 @@ from marted.planning.tiers import TierMaps, build_tier_maps
 
 HISTORY = 2000  # poses and attitudes kept for sweep assembly (>= 10 s at 62.5 Hz)
 TRACK_HISTORY = 128  # tracked states at their own times, for fixes from scans taken on the move
-LIDAR_STEPS_PER_TURN = 1440  # UTM-30LX-EW: 0.25 deg steps; a scan's 1081 take 1081 / 1440 of a turn
 # A scan newer than the last tracked state is met by extrapolating at most this far.
 EXTRAPOLATE_MAX_S = 0.1
 # Wheel speed older than this is not used to remove the centripetal acceleration of turns.
@@ -221,7 +220,7 @@ class Estimator:
         if odo is None or abs(odo.t_s - scan.t_s) > SPEED_FRESH_S or len(att) < 2:
             return None
         t0 = scan.t_s
-        t1 = t0 + scan.scan_period_s * len(scan.ranges_m) / LIDAR_STEPS_PER_TURN
+        t1 = t0 + scan.scan_period_s * len(scan.ranges_m) / LIDAR_STEPS_PER_REV
         if t1 > att[-1].t_s:
             t0, t1 = att[-2].t_s, att[-1].t_s
         y0, y1 = self.yaw_at(t0), self.yaw_at(t1)

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import structlog
 
 from marted import topics
-from marted.estimator import LIDAR_STEPS_PER_TURN
+from marted.geometry import LIDAR_STEPS_PER_REV
 from marted.localization.matching import Fix
 from marted.localization.tracker import body_from_sensor
 from marted.messages import LidarScan, Pose2D
@@ -45,7 +45,7 @@ async def fix_from_scan(self: Primitives, scan: LidarScan, *, initial: bool, mov
     before = self.core.pose()
     # The steps of a scan are measured one after another over 1081 of the 1440 steps of a turn:
     # a scan not deskewed spreads its pose over that time.
-    sweep_s = scan.scan_period_s * len(scan.ranges_m) / LIDAR_STEPS_PER_TURN if moving and motion is None else 0.0
+    sweep_s = scan.scan_period_s * len(scan.ranges_m) / LIDAR_STEPS_PER_REV if moving and motion is None else 0.0
     decision = self.core.apply_fix(fix, self.clock.now_s(), initial=initial, at=at, sweep_s=sweep_s)
     if not decision.accepted:
         self.metrics.fixes_rejected += 1

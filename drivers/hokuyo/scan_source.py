@@ -32,7 +32,6 @@ from .scans import MAX_ECHOES
 
 SCAN_PERIOD_S = 0.025  # 2400 rpm
 MAX_DISTANCE_MM = 60_000  # PP DMAX
-STEPS_PER_TURN = 1440  # PP ARES: the head measures step i at stamp + i * period / ARES
 
 _SCIP_CODES = {RangeCode.NO_OBJECT: 1, RangeCode.TOO_NEAR: 2, RangeCode.MEASUREMENT_ERROR: 3,
                RangeCode.OUT_OF_RANGE_NEAR: 4, RangeCode.OTHER: 5}
