@@ -106,12 +106,13 @@ def _stamp_window(obstacle: npt.NDArray[np.uint8], spans: Int64Array, border_blo
 
 def inflate(obstacle: BoolArray, radius_m: float, resolution_m: float, border_blocked: bool,
             out: BoolArray | None = None, window: tuple[int, int, int, int] | None = None,
-            spans: Int64Array | None = None) -> BoolArray:
+            spans: Int64Array | None = None, border_radius_m: float | None = None) -> BoolArray:
     """The blocked mask of ``obstacle`` grown by ``radius_m``.
 
     With ``out`` and ``window=(r0, r1, c0, c1)`` only that window of ``out`` is recomputed (in
     place); the rest is left alone. The result inside the window equals a full inflation.
     ``spans`` may pass ``kernel_spans(radius_m, resolution_m)`` computed once for many calls.
+    ``border_radius_m`` (default ``radius_m``) is how far the wall beyond the border reaches.
     """
     if obstacle.ndim != 2:
         raise ValueError(f"obstacle mask must be 2-D, got shape {obstacle.shape}")
@@ -127,7 +128,8 @@ def inflate(obstacle: BoolArray, radius_m: float, resolution_m: float, border_bl
     r0, r1, c0, c1 = max(0, r0), min(rows, r1), max(0, c0), min(cols, c1)
     if r0 >= r1 or c0 >= c1:
         return out
-    _stamp_window(obstacle.view(np.uint8), spans, border_blocked, radius_m / resolution_m,
+    wall_m = radius_m if border_radius_m is None else border_radius_m
+    _stamp_window(obstacle.view(np.uint8), spans, border_blocked, wall_m / resolution_m,
                   out.view(np.uint8), r0, r1, c0, c1)
     return out
 

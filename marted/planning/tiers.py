@@ -5,7 +5,8 @@ in (chapter 5). Tier 1: convex and concave cells are obstacles, full safety marg
 same obstacles, the margin scaled by ``tier2_margin_scale`` (the body radius never shrinks: a
 smaller one would plan a collision). Tier 3: as tier 2, but concave cells of known depth
 shallower than the wheel clearance are crossed at ``tier3_concave_cost`` per metre; concave
-cells of unknown depth stay obstacles.
+cells of unknown depth stay obstacles. The walls keep tier 1's margin in every tier: their place
+is known, and a lower tier squeezes past detected obstacles, never closer to a wall.
 
 Unknown cells are traversable at ``unknown_cost_factor`` per metre by default (the obstacle
 area is only partly visible from the start and the rover replans after every sweep, so
@@ -113,8 +114,9 @@ def build_tier_maps(grid: OccupancyGrid, tier: int, rover: RoverConfig, planning
             or previous.forward_free.shape != grid.cells.shape
             or (previous.forward_radius_m, previous.turn_radius_m) != (r_fwd, r_turn)):
         obstacle, shallow, unknown = tier_masks(grid, tier, rover, planning)
-        blocked_fwd = inflate(obstacle, r_fwd, res, border, spans=spans_f)
-        blocked_turn = inflate(obstacle, r_turn, res, border, spans=spans_t)
+        wall_f, wall_t = tier_radii(1, rover, planning)
+        blocked_fwd = inflate(obstacle, r_fwd, res, border, spans=spans_f, border_radius_m=wall_f)
+        blocked_turn = inflate(obstacle, r_turn, res, border, spans=spans_t, border_radius_m=wall_t)
         shallow_zone = (inflate(shallow, r_fwd, res, False, spans=spans_f) if shallow.any()
                         else np.zeros_like(shallow))
         cost_straight, cost_diag = _costs(unknown, shallow_zone, planning)
@@ -202,6 +204,7 @@ def _patch(grid: OccupancyGrid, tier: int, rover: RoverConfig, planning: Plannin
     blocked_turn = ~previous.turn_free
     cost_straight = previous.cost_straight
     cost_diag = previous.cost_diag
+    wall_f, wall_t = tier_radii(1, rover, planning)
     reach_f = kernel_reach(spans_f) + 1
     reach_t = kernel_reach(spans_t) + 1
     depth = grid.depth_m
@@ -218,9 +221,10 @@ def _patch(grid: OccupancyGrid, tier: int, rover: RoverConfig, planning: Plannin
     cost_windows = []
     for r0, r1, c0, c1 in windows:
         win_f = (r0 - reach_f, r1 + reach_f, c0 - reach_f, c1 + reach_f)
-        inflate(obstacle, r_fwd, res, border, out=blocked_fwd, window=win_f, spans=spans_f)
+        inflate(obstacle, r_fwd, res, border, out=blocked_fwd, window=win_f, spans=spans_f, border_radius_m=wall_f)
         inflate(obstacle, r_turn, res, border, out=blocked_turn,
-                window=(r0 - reach_t, r1 + reach_t, c0 - reach_t, c1 + reach_t), spans=spans_t)
+                window=(r0 - reach_t, r1 + reach_t, c0 - reach_t, c1 + reach_t), spans=spans_t,
+                border_radius_m=wall_t)
         if zoned:
             inflate(shallow, r_fwd, res, False, out=shallow_zone, window=win_f, spans=spans_f)
         cost_windows.append((max(0, win_f[0]), min(rows, win_f[1]), max(0, win_f[2]), min(cols, win_f[3])))

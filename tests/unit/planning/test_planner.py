@@ -183,6 +183,25 @@ def test_narrow_gap_triggers_tier_2():
     assert len(result.waypoints) <= 3
 
 
+def test_lower_tiers_keep_tier_1_margin_to_the_walls():
+    # Tiers 2 and 3 squeeze past detected obstacles, never closer to a wall: a turn in place a
+    # few centimetres further from the start wall than the half-diagonal touched it on the move.
+    res = 0.05
+    cells = np.zeros((76, 148), dtype=np.uint8)
+    cells[30:34, 70:74] = Cell.CONVEX
+    grid = OccupancyGrid(0.0, 0.0, res, cells)
+    one = build_tier_maps(grid, 1, ROVER, PLANNING)
+    fwd_r, turn_r = tier_radii(1, ROVER, PLANNING)
+    centres = (np.arange(148) + 0.5) * res
+    for tier in (2, 3):
+        maps = build_tier_maps(grid, tier, ROVER, PLANNING)
+        assert np.array_equal(maps.turn_free[:, 0:40], one.turn_free[:, 0:40])
+        assert centres[np.argmax(maps.turn_free[38])] >= turn_r
+        assert centres[np.argmax(maps.forward_free[38])] >= fwd_r
+        # Around the rock the smaller margin still frees cells tier 1 blocks.
+        assert maps.turn_free.sum() > one.turn_free.sum()
+
+
 def test_enclosed_goal_is_an_explicit_no_path():
     cells = np.zeros((76, 148), dtype=np.uint8)
     yy, xx = np.mgrid[0:76, 0:148]
