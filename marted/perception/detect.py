@@ -33,10 +33,19 @@ from marted.perception.heightmap import (
     no_return_cells,
     residuals,
 )
-from marted.perception.params import BEARING_BINS, GAP_MAX_M, GAP_MIN_RANGE_M, SHADOW_WALK_M, DetectParams
+from marted.perception.params import (
+    BEARING_BINS,
+    GAP_MAX_M,
+    GAP_MIN_RANGE_M,
+    NEAR_EDGE_DEPTH_FACTOR,
+    NEAR_EDGE_M,
+    NEAR_EDGE_RANGE_M,
+    SHADOW_WALK_M,
+    DetectParams,
+)
 from marted.perception.result import Detection, Region, checked_cloud
 from marted.perception.rim import rim_shadows
-from marted.perception.shadows import gap_shadow, nearest_by_bearing, scan_lines, shadow_walk
+from marted.perception.shadows import gap_shadow, near_edge_shallow, nearest_by_bearing, scan_lines, shadow_walk
 from marted.perception.sweep import Sweep
 
 
@@ -111,15 +120,22 @@ def _rocks(pts: FloatArray, res: Residuals, grid: CellGrid, params: DetectParams
     return Rocks(obstacles, footprints, rock_mask, near_rock)
 
 
-def _crater_evidence(hm: HeightMap, res: Residuals, rocks: Rocks, params: DetectParams,
-                     sensor_xyz_m: tuple[float, float, float]) -> CraterEvidence:
+def _crater_evidence(pts: FloatArray, near: FloatArray, hm: HeightMap, res: Residuals, rocks: Rocks,
+                     params: DetectParams, sensor_xyz_m: tuple[float, float, float]) -> CraterEvidence:
     """Returns below the ground count as crater evidence away from rocks and, beyond
     ``crater_max_range_m``, not at all: at grazing incidence the attitude error (a few tenths of
-    a degree: 15 mm at 3.5 m) moves the ground by as much as a shallow crater's depth."""
-    cx, cy = hm.grid.centres()
+    a degree: 15 mm at 3.5 m) moves the ground by as much as a shallow crater's depth. At the
+    data's near edge (``NEAR_EDGE_M``, the sweep's lowest lines) the ground is extrapolated: a return counts there only
+    ``NEAR_EDGE_DEPTH_FACTOR`` times as deep."""
+    g = hm.grid
+    cx, cy = g.centres()
     rng_grid = np.hypot(cx[:, None] - sensor_xyz_m[0], cy[None, :] - sensor_xyz_m[1])
     keep = ~rocks.near_rock & ~(rng_grid > params.crater_max_range_m)
-    below = np.where(keep, res.below, 0)
+    depth = params.crater_min_depth_m
+    edge = near_edge_shallow(pts, res.resid_m, sensor_xyz_m[0], sensor_xyz_m[1], near, NEAR_EDGE_M,
+                             NEAR_EDGE_RANGE_M, depth, NEAR_EDGE_DEPTH_FACTOR * depth, g.ox_m, g.oy_m,
+                             g.cell_m, g.nx, g.ny)
+    below = np.where(keep, res.below - edge, 0)
     void = res.void & keep
     far_wall = far_walls(res, rocks.near_rock, rng_grid, params)
     # A centimetre or more below the ground: the top of a far wall seen from afar.
@@ -156,7 +172,7 @@ def _hidden_ground(hm: HeightMap, G: FloatArray, rocks: Rocks, rng_grid_m: Float
     return HiddenGround(gap, rockish, off_axis, dust), (lines, hx, hy)
 
 
-def _crater_cells(pts: FloatArray, hm: HeightMap, G: FloatArray, ev: CraterEvidence, params: DetectParams,
+def _crater_cells(near: FloatArray, hm: HeightMap, G: FloatArray, ev: CraterEvidence, params: DetectParams,
                   sensor_xyz_m: tuple[float, float, float],
                   missing_rays: tuple[FloatArray, FloatArray] | None, dust: np.ndarray) -> np.ndarray:
     """Cells with points below the ground, crossed below it by a beam, or of a far wall, then
@@ -164,7 +180,6 @@ def _crater_cells(pts: FloatArray, hm: HeightMap, G: FloatArray, ev: CraterEvide
     such a crater (never start one: dust and absorbing patches lose single beams anywhere).
     Neither reaches into ground hidden by dust (``dust``): a beam lost there died in the cloud."""
     g = hm.grid
-    near = nearest_by_bearing(pts, sensor_xyz_m[0], sensor_xyz_m[1], BEARING_BINS)
     seeds = (ev.below > 0) | ev.void | ev.far_wall
     mask = shadow_walk(seeds, hm.count, g.ox_m, g.oy_m, g.cell_m,
                        sensor_xyz_m[0], sensor_xyz_m[1], SHADOW_WALK_M, near)
@@ -219,9 +234,10 @@ def detect_default(points_m: FloatArray, config: PerceptionConfig | DetectParams
     G = fit_ground(hm, params, ground_z_m, n_in, rejected, refit_low=sweep is None)
     res = residuals(pts, G, hm.grid, params, sensor_xyz_m)
     rocks = _rocks(pts, res, hm.grid, params, sensor_xyz_m)
-    ev = _crater_evidence(hm, res, rocks, params, sensor_xyz_m)
+    near = nearest_by_bearing(pts, sensor_xyz_m[0], sensor_xyz_m[1], BEARING_BINS)
+    ev = _crater_evidence(pts, near, hm, res, rocks, params, sensor_xyz_m)
     hidden, _ = _hidden_ground(hm, G, rocks, ev.rng_grid_m, params, sensor_xyz_m, sweep, ground_z_m)
-    mask = _crater_cells(pts, hm, G, ev, params, sensor_xyz_m, missing_rays, hidden.dust)
+    mask = _crater_cells(near, hm, G, ev, params, sensor_xyz_m, missing_rays, hidden.dust)
     cells = _hidden_craters(mask, hm, G, ev, rocks, hidden, params, region, sweep)
     craters, crater_fps, accepted = crater_obstacles(cells.mask, ev.below, res.min_r_m, cells.hidden, hm.grid,
                                                      params, hidden.gap)

@@ -29,6 +29,15 @@ BEARING_BINS = 720
 # crater only lowers the returns; its far wall's tops, 1-3 cm down, otherwise pull the ground
 # toward them and hide the crater from the far-wall cue). About 4x the fit's 2 mm RMS.
 GROUND_LOW_REJECT_M = 0.008
+# The near edge of the data: a return this close to the nearest one of its bearing sector, where
+# that is at most NEAR_EDGE_RANGE_M from the sensor (the sweep's lowest lines). The ground there
+# is fitted from one side only: on ground falling toward the sensor it sat 15-30 mm above the
+# truth (a shallow crater's seen depth). A crater that near is seen from 35-40 deg above, deep
+# into its bowl, so such a return counts as below the ground only at NEAR_EDGE_DEPTH_FACTOR x
+# crater_min_depth_m (at 2.0, 50 mm craters centred at the edge were lost in 3 of 6 sweeps).
+NEAR_EDGE_M = 0.1
+NEAR_EDGE_RANGE_M = 1.0
+NEAR_EDGE_DEPTH_FACTOR = 1.5
 # Cells this close to the region's edge touch it (a wall's foot).
 REGION_EDGE_M = 0.15
 

@@ -45,6 +45,30 @@ def nearest_by_bearing(points: np.ndarray, sx: float, sy: float, bins: int) -> n
 
 
 @njit(cache=True, nogil=True)
+def near_edge_shallow(points: np.ndarray, resid: np.ndarray, sx: float, sy: float, near: np.ndarray,
+                      edge_m: float, max_range_m: float, lo_m: float, hi_m: float, ox: float, oy: float,
+                      cell: float, nx: int, ny: int) -> np.ndarray:
+    """Per cell, the returns within ``edge_m`` of their bearing's nearest return (``near``, from
+    :func:`nearest_by_bearing`) where that is within ``max_range_m``, whose residual lies in
+    ``(-hi_m, -lo_m)``."""
+    out = np.zeros((nx, ny), dtype=np.int64)
+    for k in range(points.shape[0]):
+        r = resid[k]
+        if not (-hi_m < r < -lo_m):
+            continue
+        dx = points[k, 0] - sx
+        dy = points[k, 1] - sy
+        first = np.sqrt(near[bearing_bin(dx, dy, near.shape[0])])
+        if first > max_range_m or np.sqrt(dx * dx + dy * dy) - first > edge_m:
+            continue
+        i = int((points[k, 0] - ox) / cell)
+        j = int((points[k, 1] - oy) / cell)
+        if 0 <= i < nx and 0 <= j < ny:
+            out[i, j] += 1
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _looked_at(x: float, y: float, sx: float, sy: float, near: np.ndarray) -> bool:
     """Whether (x, y) lies beyond the nearest return of its bearing sector (inside the sweep's
     ground footprint, so an empty cell there is hidden ground rather than ground never scanned)."""

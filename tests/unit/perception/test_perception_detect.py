@@ -33,7 +33,7 @@ from marted.config import Config
 from marted.messages import Cell
 from marted.perception.detect import detect_sweep
 from marted.perception.grid import arena_grid, mark_detection
-from marted.perception.result import NoGroundError, PerceptionError
+from marted.perception.result import NoGroundError, PerceptionError, arena_region
 
 SEEDS = 5
 
@@ -198,3 +198,29 @@ def test_crater_hidden_behind_its_rim_is_found_by_its_rim_shadow() -> None:
         # Without the rim-shadow evidence (more lines than a sweep has) it is lost.
         blind = s.config.with_updates(perception={"rim_min_lines": 100_000}).perception
         assert not matches(detect_sweep(s.sweep, blind, s.region), t, detected_tolerance_m(t))
+
+
+def test_a_dip_at_the_near_edge_of_the_data_is_ground_and_a_crater_there_is_found() -> None:
+    # The ground at the sweep's lowest lines is fitted from one side only: on ground falling
+    # toward the sensor it sat 15-30 mm too high, and a smooth 42 mm dip there became a crater
+    # that closed the only lane (mission seeds 8 and 1003). A true crater there still shows.
+    from marted.bench.perception_scenes import _sweep, scene_config
+    from marted.sim.world import Crater, World, _node_coords
+
+    cfg = scene_config()
+    x, y = 1.0, 1.9
+    sx = x + cfg.rover.lidar_forward_m
+    xs, ys = _node_coords(cfg)
+    region = arena_region(cfg.arena.length_m, cfg.arena.width_m, cfg.perception.wall_margin_m)
+    false = 0
+    for depth_m, ahead_m in ((0.045, 0.35), (0.05, 0.3), (0.06, 0.25), (0.06, 0.35)):
+        dip = -depth_m * np.exp(-((xs[None, :] - sx - ahead_m) ** 2 + (ys[:, None] - y) ** 2) / (2 * 0.2 ** 2))
+        for seed in range(3):
+            det = detect_sweep(_sweep(cfg, World(cfg, dip), x, y, 0.0, seed), cfg.perception, region)
+            false += sum(o.kind == "crater" for o in det.obstacles)
+    assert false == 0
+    for diameter_m, ahead_m in ((0.25, 0.45), (0.35, 0.45), (0.25, 0.55)):
+        for seed in range(3):
+            world = World.generate(cfg, seed).with_obstacles(craters=[Crater(sx + ahead_m, y, diameter_m, 0.05)])
+            det = detect_sweep(_sweep(cfg, world, x, y, 0.0, seed), cfg.perception, region)
+            assert any(o.kind == "crater" and math.hypot(o.x_m - sx - ahead_m, o.y_m - y) < 0.2 for o in det.obstacles)
