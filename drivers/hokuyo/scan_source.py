@@ -194,14 +194,35 @@ class SimScanSource:
         fault = getattr(self._rig, "lidar_fault", None)
         return bool(fault.active(t_s)) if fault is not None else False
 
+    def _moving_sensor_poses(self, t_s: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Per-step LIDAR poses of the scan stamped ``t_s`` (step 0's time, SCIP 2.0), the body's
+        motion carried on from its twist over the scan period before the stamp: the scan is
+        sent at its stamp, before physics has passed its last step. Over 25 ms at the rover's
+        0.8 m/s^2 that is within 0.25 mm of the true path; the servo angles are the stamp's."""
+        from marted.sim.lidar_model import sensor_poses, step_times_s
+
+        rig = self._rig
+        q = rig.poses_at(np.array([t_s - self.period_s, t_s]))
+        rate = (q[1] - q[0]) / self.period_s
+        rate[5] = math.remainder(float(q[1, 5] - q[0, 5]), 2.0 * math.pi) / self.period_s
+        dt = step_times_s(t_s, 0, STEP_COUNT - 1, self.period_s) - t_s
+        steps = q[1][None, :] + rate[None, :] * dt[:, None]
+        g_roll, g_pitch = rig.servos.angles_at(t_s)
+        return sensor_poses(*(steps[:, k] for k in range(6)), g_roll, g_pitch, rig.config.rover)
+
     def scan_at(self, t_s: float, gimbal_at_stamp: tuple[float, float] | None = None) -> SimScanRecord:
         """The scan stamped ``t_s``; with ``gimbal_at_stamp`` (the servo angles read at the stamp)
-        each step is cast from the sensor pose at its own time (``sim.lidar.scan_motion``)."""
+        each step is cast from the sensor pose at its own time, asked of physics once the last
+        step is past; else with ``sim.lidar.scan_motion`` each step from the pose the body's
+        twist carries it to (:meth:`_moving_sensor_poses`), and without it all from the stamp's."""
         from marted.sim.lidar_model import simulate_echo_scan, simulate_scan
 
         rig = self._rig
+        motion = bool(getattr(self._lidar_cfg, "scan_motion", False)) and hasattr(rig, "poses_at")
         if gimbal_at_stamp is not None:
             R, p = rig.scan_sensor_poses(t_s, 0, STEP_COUNT - 1, gimbal_at_stamp, self.period_s)
+        elif motion:
+            R, p = self._moving_sensor_poses(t_s)
         elif hasattr(rig, "sensor_pose_at"):
             R, p = rig.sensor_pose_at(t_s)  # the pose at the scan's own time, not "now"
         else:

@@ -197,8 +197,10 @@ async def test_identify_and_time_sync() -> None:
         assert info.state["LASR"] == "OFF" and info.scan_period_s == pytest.approx(0.025)
         sync = await lidar.sync_time(samples=8)
         assert sync.samples == 8 and 0 < sync.round_trip_s < 0.05
-        # Truth: counter = floor(t_ms) + start (mod 2^24), so host_s = counter/1000 - start/1000 (+ wraps).
-        err_s = min(abs(sync.offset_s - (m * TIMESTAMP_MODULUS - start) * 1e-3) for m in (-1, 0, 1))
+        # Truth: counter = floor(t_ms) + start (mod 2^24), so host_s = counter/1000 - start/1000 (+ wraps:
+        # the loop clock counts from the machine's boot, past 2^24 ms after 4.7 hours up).
+        wraps = round((sync.offset_s * 1e3 + start) / TIMESTAMP_MODULUS)
+        err_s = abs(sync.offset_s - (wraps * TIMESTAMP_MODULUS - start) * 1e-3)
         assert err_s <= 0.5 * sync.round_trip_s + 0.0015
         assert not emulator.time_adjust  # TM2 left the adjust mode
 

@@ -187,3 +187,28 @@ def test_a_scan_during_a_gimbal_slew_has_each_step_at_the_servos_angle_at_its_ti
     ok = np.isfinite(truth)
     assert ok.sum() > 900
     assert np.max(np.abs(scan.ranges_m[ok] - truth[ok])) < 1e-6  # type: ignore[attr-defined]
+
+
+def test_the_scip_emulators_scan_carries_the_bodys_motion_over_its_steps() -> None:
+    # The SCIP source sends a scan at its stamp, before physics has passed its last step: it
+    # carries the body on with its twist at the stamp. Against the poses physics gives once the
+    # last step is past: within 0.5 mm and 0.01 deg while driving and turning at once.
+    from marted.drivers.hokuyo.scan_source import STEP_COUNT, SimScanSource
+
+    cfg = Config().with_updates(sim={"start": {"x_m": 2.0, "y_m": 1.89, "yaw_deg": 0.0},
+                                     "lidar": {"range_noise_m": 0.0}})
+    scan, rig, _ = _drive_and_scan(cfg)
+    t_s = scan.t_s  # type: ignore[attr-defined]
+    source = SimScanSource(rig)
+    R, p = source._moving_sensor_poses(t_s)
+    assert R.shape == (STEP_COUNT, 3, 3) and p.shape == (STEP_COUNT, 3)
+    R_true, p_true = rig.sensor_poses_at(step_times_s(t_s), *rig.servos.angles_at(t_s))
+    assert np.max(np.linalg.norm(p - p_true, axis=1)) < 5e-4
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    yaw_true = np.arctan2(R_true[:, 1, 0], R_true[:, 0, 0])
+    assert np.max(np.abs(yaw - yaw_true)) < math.radians(0.01)
+    assert yaw[-1] - yaw[0] > math.radians(0.5)  # it did turn over the scan
+    record = source.scan_at(t_s)
+    truth, _ = simulate_scan(rig.world, R_true, p_true, np.random.default_rng(0), cfg.sim.lidar)
+    ok = np.isfinite(truth) & np.isfinite(record.ranges_m)
+    assert ok.sum() > 900 and np.max(np.abs(record.ranges_m[ok] - truth[ok])) < 2e-3
