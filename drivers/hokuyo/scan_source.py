@@ -208,7 +208,8 @@ class SimScanSource:
         dt = step_times_s(t_s, 0, STEP_COUNT - 1, self.period_s) - t_s
         steps = q[1][None, :] + rate[None, :] * dt[:, None]
         g_roll, g_pitch = rig.servos.angles_at(t_s)
-        return sensor_poses(*(steps[:, k] for k in range(6)), g_roll, g_pitch, rig.config.rover)
+        x, y, z, roll, pitch, yaw = steps.T
+        return sensor_poses(x, y, z, roll, pitch, yaw, g_roll, g_pitch, rig.config.rover)
 
     def scan_at(self, t_s: float, gimbal_at_stamp: tuple[float, float] | None = None) -> SimScanRecord:
         """The scan stamped ``t_s``; with ``gimbal_at_stamp`` (the servo angles read at the stamp)
