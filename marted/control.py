@@ -29,6 +29,8 @@ MAX_ARC_TURN_RAD = math.radians(45.0)
 # Heading error beyond which a leg turns in place again; a leg entered on an arc allows its turn.
 SPIN_ABOVE_RAD = math.radians(30.0)
 ARC_SPIN_ABOVE_RAD = MAX_ARC_TURN_RAD + math.radians(5.0)
+# A spin decelerates at this fraction of the wheels' yaw acceleration (margin for the drive's lag).
+SPIN_DECEL_FRACTION = 0.6
 
 
 @dataclass(frozen=True, slots=True)
@@ -41,7 +43,6 @@ class FollowParams:
     arrive_tolerance_m: float = 0.03
     k_heading: float = 2.5  # 1/s: heading error -> turn rate while driving
     k_cross: float = 3.0  # 1/(m s): cross-track error -> turn rate while driving
-    k_turn: float = 3.0  # 1/s: heading error -> turn rate while turning in place
     min_turn_rate_rad_s: float = math.radians(4.0)
     min_speed_m_s: float = 0.03
     # Backing up the LIDAR sees nothing ahead of the motion: slower, over ground already driven.
@@ -156,10 +157,12 @@ def follow_step(
 
 
 def _turn(e: float, p: FollowParams, cross: float, remaining: float) -> FollowCommand:
-    omega = p.k_turn * e
-    mag = min(p.max_turn_rate_rad_s, max(p.min_turn_rate_rad_s, abs(omega)))
-    # Slow the last degrees so the spin does not overshoot the tolerance.
-    mag = min(mag, math.sqrt(2.0 * math.radians(120.0) * abs(e)))
+    # The rate that stops at the middle of the tolerance decelerating at SPIN_DECEL_FRACTION of
+    # the yaw acceleration the wheels can give (2 a / track): the spin ends at the limit rate
+    # instead of closing its last 15 deg exponentially, and stops short of overshooting.
+    decel = SPIN_DECEL_FRACTION * 2.0 * p.max_accel_m_s2 / p.track_m
+    to_go = max(abs(e) - 0.5 * p.heading_tolerance_rad, 0.0)
+    mag = min(p.max_turn_rate_rad_s, max(p.min_turn_rate_rad_s, math.sqrt(2.0 * decel * to_go)))
     omega = math.copysign(mag, e)
     left, right = _wheels(0.0, omega, p.track_m)
     return FollowCommand(left, right, "turn", e, cross, remaining)

@@ -122,6 +122,29 @@ def test_pure_turn_reaches_the_final_yaw() -> None:
     assert max(abs(o) for o in omegas) <= PARAMS.max_turn_rate_rad_s + 1e-9
 
 
+@pytest.mark.parametrize("turn_deg", [179.0, 90.0, 10.0])
+def test_a_spin_ends_at_the_rate_limit_without_overshoot(turn_deg: float) -> None:
+    # A body whose yaw rate follows the command at the wheels' acceleration (2 a / track):
+    # the spin takes the time at the rate limit plus the ramps, and stops inside the tolerance
+    # on the near side (an exponential tail took 0.3 s longer and stopped at its edge).
+    accel = 2.0 * PARAMS.max_accel_m_s2 / PARAMS.track_m
+    target = math.radians(turn_deg)
+    yaw = rate = t = 0.0
+    while t < 10.0:
+        cmd = follow_step(1.0, 1.0, yaw, (1.0, 1.0), (1.0, 1.0), PARAMS, True, target)
+        want = 0.0 if cmd.mode == "arrived" else (cmd.right_m_s - cmd.left_m_s) / PARAMS.track_m
+        for _ in range(4):
+            rate += max(-accel * DT_S / 4, min(accel * DT_S / 4, want - rate))
+            yaw += rate * DT_S / 4
+        t += DT_S
+        if cmd.mode == "arrived" and rate == 0.0:
+            break
+    w = PARAMS.max_turn_rate_rad_s
+    ideal = max(target / w + w / accel, 2.0 * math.sqrt(target / accel))
+    assert t <= ideal + 0.15
+    assert 0.0 <= target - yaw <= PARAMS.heading_tolerance_rad
+
+
 def test_zero_leg_without_final_yaw_arrives_at_once() -> None:
     cmd = follow_step(0.5, 0.5, 1.0, (0.5, 0.5), (0.5, 0.5), PARAMS, True, None, True)
     assert cmd.mode == "arrived"
