@@ -315,8 +315,8 @@ class Travel:
                     # next sweep then looks straight ahead (a leg is never driven on through
                     # ground no sweep has seen).
                     d_m = covered
-                    while d_m > 0.2 and not self.d.can_turn_at(pose.x_m + dx * d_m / length,
-                                                               pose.y_m + dy * d_m / length):
+                    while d_m > 0.2 and not self.can_stop_at(pose.x_m + dx * d_m / length,
+                                                             pose.y_m + dy * d_m / length, math.atan2(dy, dx)):
                         d_m -= 0.05
                     if d_m <= 0.2:
                         d_m = max(covered, 0.05)
@@ -340,6 +340,18 @@ class Travel:
                     # The attitude so far stays in use: a stop to recalibrate is not a fault.
                     log.warning("recalibration_skipped", reason=str(err))
         return "arrived"
+
+    def can_stop_at(self, x_m: float, y_m: float, heading_rad: float) -> bool:
+        """Whether a leg cut here leaves a start the planner takes: the rover can turn in place
+        here, or faces within the alignment tolerance of a 45 deg heading, or can snap onto the
+        nearest one (:meth:`snap_to_lattice`). A smoothed leg runs off the lattice; stopped on
+        it outside the Turn Grid no tier has a path."""
+        if self.d.can_turn_at(x_m, y_m):
+            return True
+        nearest = round(heading_rad / (math.pi / 4)) * (math.pi / 4)
+        if abs(_wrap(heading_rad - nearest)) <= math.radians(self.cfg.planning.align_tolerance_deg):
+            return True
+        return self.d.can_rotate(x_m, y_m, heading_rad, nearest)
 
     def arc_at(self, a: Waypoint, b: Waypoint, c: Waypoint) -> tuple[float, float]:
         """(speed, handover) to fly waypoint ``b`` as an arc from leg a-b onto leg b-c, or (0, 0)
