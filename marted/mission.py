@@ -247,16 +247,25 @@ class Mission:
         if not fix.ok:
             log.warning("relocalize_failed", reason=fix.reason)
 
+    async def _turn_clear(self, yaw_rad: float) -> None:
+        """Turn in place to ``yaw_rad``, first backing straight off (:meth:`Travel.back_up`)
+        when the footprint the turn sweeps from the fixed pose is not clear: a dump reached
+        with the track drifted a few centimetres stands too near the wall to turn."""
+        pose = self.d.pose()
+        if not self.d.can_rotate(pose.x_m, pose.y_m, pose.yaw_rad, yaw_rad):
+            await self.travel.back_up([])
+        await self.d.turn_to(yaw_rad)
+
     async def _to_mining(self) -> None:
         self.state("face_obstacles")
-        await self.d.turn_to(0.0)
+        await self._turn_clear(0.0)
         await self.relocalize()
         reached = await self.travel.travel(self.dig_points, 0.0, sweep_ahead=True)
         self._prefer(self.dig_points, reached)
 
     async def _to_bin(self) -> None:
         self.state("face_start")
-        await self.d.turn_to(math.pi)
+        await self._turn_clear(math.pi)
         await self.relocalize()
         reached = await self.travel.travel(self.dump_points, self.dump_yaw_rad, sweep_ahead=True)
         self._prefer(self.dump_points, reached)
