@@ -252,10 +252,14 @@ class SimScanSource:
         costs what every other does; the seeded LIDAR noise is left untouched."""
         from marted.sim.lidar_model import simulate_echo_scan, simulate_scan
 
-        R, p = self._rig.sensor_pose_now()
-        simulate_scan(self._rig.world, R, p, np.random.default_rng(0), self._lidar_cfg, 0, STEP_COUNT - 1)
-        if self.echoes:
-            simulate_echo_scan(self._rig.world, R, p, np.random.default_rng(0), self._lidar_cfg, 0, STEP_COUNT - 1)
+        poses = [self._rig.sensor_pose_now()]
+        if bool(getattr(self._lidar_cfg, "scan_motion", False)) and hasattr(self._rig, "poses_at"):
+            poses.append(self._moving_sensor_poses(self._clock.now_s()))  # the per-step signature
+        for R, p in poses:
+            simulate_scan(self._rig.world, R, p, np.random.default_rng(0), self._lidar_cfg, 0, STEP_COUNT - 1)
+            if self.echoes:
+                simulate_echo_scan(self._rig.world, R, p, np.random.default_rng(0), self._lidar_cfg, 0,
+                                   STEP_COUNT - 1)
 
     async def next_scan(self) -> tuple[int, npt.NDArray[np.uint32] | EchoScan]:
         t_s = self._last_s = _next_boundary_s(self._clock, self.period_s, self._last_s)
